@@ -1,0 +1,150 @@
+"""``sp_gym/ArmMotor-v0``: the 2-DoF arm with DC-motor dynamics (``eps`` = inductance)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from sp_gym.envs.base import SlowFastEnv
+from sp_gym.errors import InvalidParameterError
+from sp_gym.systems.arm import ArmParams, ArmSystem
+from sp_gym.systems.base import check_finite_positive, replace_params
+
+
+class ArmMotorEnv(SlowFastEnv):
+    """A planar two-link arm in the vertical plane whose joints are driven by DC motors.
+
+    ## Description
+
+    The mechanical part (slow, :math:`x = (q, \\omega)`) is the standard two-link arm with
+    gravity and joint damping; each joint is driven by a DC motor whose current (fast,
+    :math:`z = I`) obeys :math:`L\\dot I = V - RI - K_\\omega\\omega`. The inductance
+    :math:`L = \\epsilon` sets the timescale separation: as ``eps -> 0`` the currents follow
+    :math:`I_{eq} = R^{-1}(V - K_\\omega\\omega)` instantly and the arm obeys the reduced model of
+    the paper's eq. (9). ``eps = 0`` *is* that reduced model. The workspace holds five circular
+    obstacles and the joints have limits; the task is to swing from hanging at rest
+    (:math:`q = 0`) to :math:`q_{target} = (180^\\circ, 0)` without touching either. Parameters
+    are the paper's Table I (see :class:`sp_gym.systems.arm.ArmParams`).
+
+    ## Action Space
+
+    ``Box(-60, 60, (2,), float32)``: the motor voltages.
+
+    | Num | Action        | Min | Max | Unit |
+    |-----|---------------|-----|-----|------|
+    | 0   | voltage V1    | -60 | 60  | V    |
+    | 1   | voltage V2    | -60 | 60  | V    |
+
+    The action is applied as given (not clipped; SB3 clips to the box). Under a stage feedback
+    law (e.g. the safety filter) the action is the law's nominal input.
+
+    ## Observation Space
+
+    ``Box(-inf, inf, (6,), float32)``:
+
+    | Num | Observation             | Unit  |
+    |-----|-------------------------|-------|
+    | 0   | joint angle q1          | rad   |
+    | 1   | joint angle q2          | rad   |
+    | 2   | joint velocity w1       | rad/s |
+    | 3   | joint velocity w2       | rad/s |
+    | 4   | motor current I1        | A     |
+    | 5   | motor current I2        | A     |
+
+    With ``eps = 0`` the currents are the algebraic :math:`I_{eq}(x, V)`.
+
+    ## Rewards
+
+    :math:`r = -(\\|q - q_{target}\\|^2 + 0.1\\|\\omega\\|^2 + 10^{-4}\\|a\\|^2)` per step.
+    Safety is not in the reward: ``info["cost"]`` flags violations (safety-gymnasium
+    convention) and the safety wrappers handle the rest.
+
+    ## Starting State
+
+    At rest, :math:`q_1 \\sim U[0, n]`, :math:`q_2 \\sim U[-n, n]` with ``n = init_noise`` (rad;
+    :math:`q_1 \\ge 0` keeps the start inside the joint limit), :math:`\\omega = 0`, :math:`I = 0`.
+    ``reset(options={"state": [q1, q2, w1, w2, I1, I2]})`` sets an exact state (the paper's
+    experiment starts at all zeros).
+
+    ## Episode End
+
+    Never terminates on its own except when the state becomes non-finite (``info["nonfinite"]``).
+    Truncation at 1000 steps (10 s) comes from ``max_episode_steps`` at registration.
+
+    ## Arguments
+
+    | Argument        | Default        | Meaning                                                |
+    |-----------------|----------------|--------------------------------------------------------|
+    | ``eps``         | ``0.005``      | inductance L (H); ``0`` = reduced model                |
+    | ``dt``          | ``0.01``       | control period (s)                                     |
+    | ``substeps``    | ``4``          | ETDRK4 sub-steps per control period                    |
+    | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
+    | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
+    | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
+    | ``render_mode`` | ``None``       | ``"human"`` or ``"rgb_array"``                         |
+    | ``params``      | ``ArmParams()``| all physical/barrier parameters at once                |
+    | ``**physical``  |                | any field of ``ArmParams`` (``m``, ``R``, ``K_I``, ...)|
+
+    ```python
+    import gymnasium as gym, sp_gym
+    env = gym.make("sp_gym/ArmMotor-v0", eps=1e-3, R=0.6)
+    ```
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    def __init__(
+        self,
+        eps: float = 0.005,
+        dt: float = 0.01,
+        substeps: int = 4,
+        q_target: Any = (math.pi, 0.0),
+        init_noise: float = 0.01,
+        violation_tol: float = 1e-6,
+        render_mode: str | None = None,
+        params: ArmParams | None = None,
+        **physical: Any,
+    ) -> None:
+        base = params if params is not None else ArmParams()
+        if not isinstance(base, ArmParams):
+            raise TypeError(f"params must be an ArmParams, got {type(base)!r}")
+        system = ArmSystem(replace_params(base, physical, "ArmMotorEnv"))
+        super().__init__(system, eps=eps, dt=dt, substeps=substeps,
+                         violation_tol=violation_tol, render_mode=render_mode)
+        self.q_target = np.asarray(q_target, dtype=np.float64).reshape(-1)
+        if self.q_target.shape != (2,) or not np.all(np.isfinite(self.q_target)):
+            raise InvalidParameterError(f"q_target must be two finite angles (rad), got {q_target!r}")
+        self.init_noise = check_finite_positive("init_noise", init_noise, allow_zero=True)
+        self.action_space = spaces.Box(-60.0, 60.0, shape=(2,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
+
+    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        n = self.init_noise
+        y = np.zeros(6)
+        y[0] = rng.uniform(0.0, n) if n > 0 else 0.0
+        y[1] = rng.uniform(-n, n) if n > 0 else 0.0
+        return y
+
+    def _reward(self, a: np.ndarray) -> float:
+        y = self._integrator.y
+        e1, e2 = y[0] - self.q_target[0], y[1] - self.q_target[1]
+        return -(e1 * e1 + e2 * e2 + 0.1 * (y[2] * y[2] + y[3] * y[3])
+                 + 1e-4 * (a[0] * a[0] + a[1] * a[1]))
+
+    def distance_to_target(self) -> float:
+        """:math:`\\|q - q_{target}\\|` (rad)."""
+        y = self._integrator.y
+        return float(math.hypot(y[0] - self.q_target[0], y[1] - self.q_target[1]))
+
+    def _draw(self, surface: Any) -> None:
+        from sp_gym.envs.rendering import draw_arm
+
+        prm = self.system.params
+        draw_arm(surface, self._integrator.x[:2], prm.l, np.asarray(prm.obstacle_centres, float),
+                 prm.obstacle_radius, self.q_target,
+                 unsafe=bool(self._last_info.get("cost", 0.0) > 0.0))

@@ -1,0 +1,265 @@
+"""The thin gymnasium adapter shared by every slow-fast environment.
+
+Subclasses provide the system, the spaces, the initial-state distribution, the reward and the
+picture; this class owns validation, the integrator, the stage feedback law, safety accounting in
+``info`` and non-finite handling. It never truncates (``max_episode_steps`` at registration does).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, ClassVar, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
+from sp_gym.integrate import (
+    HOLD,
+    OUT_ARGMIN,
+    OUT_FINITE,
+    OUT_H,
+    OUT_MARGIN,
+    OUT_V,
+    Feedback,
+    Integrator,
+)
+from sp_gym.systems.base import SlowFastSystem, check_eps, check_finite_positive
+
+#: The ``info`` keys every env step reports (stable; wrappers add prefixed keys beside them).
+INFO_KEYS: tuple[str, ...] = (
+    "eps", "min_margin", "min_margin_constraint", "cost", "h", "V", "u", "nonfinite",
+)
+
+
+def check_substeps(substeps: Any) -> int:
+    """Validate a sub-step count: an integer ``>= 1``."""
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise InvalidParameterError(f"substeps must be an integer >= 1, got {substeps!r}")
+    return int(substeps)
+
+
+class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Base class: a full slow-fast system stepped over control periods ``dt``.
+
+    ``info`` of every step (see :data:`INFO_KEYS`):
+
+    ========================= ===============================================================
+    ``eps``                   the timescale parameter of this env (float)
+    ``min_margin``            :math:`\\min_j \\bar h_j` over every integrator stage of the step
+    ``min_margin_constraint`` index ``j`` attaining it (names: ``env.constraint_names``)
+    ``cost``                  ``1.0`` if ``min_margin < -violation_tol`` else ``0.0``
+    ``h``                     the default barrier :math:`h(x)` at the end of the step
+    ``V``                     composite barrier :math:`h(x) - U(z - z^{eq}(x, u))` at the end,
+                              with ``u`` the applied input there
+    ``u``                     the input applied at the end of the step (float64 array)
+    ``nonfinite``             ``True`` if the state became non-finite (the episode then
+                              terminates and the observation is the last finite state)
+    ========================= ===============================================================
+    """
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        system: SlowFastSystem,
+        *,
+        eps: float,
+        dt: float,
+        substeps: int,
+        violation_tol: float,
+        render_mode: str | None,
+    ) -> None:
+        self.system = system
+        self.eps = check_eps(eps)
+        self.dt = check_finite_positive("dt", dt)
+        self.substeps = check_substeps(substeps)
+        self.violation_tol = check_finite_positive("violation_tol", violation_tol, allow_zero=True)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise InvalidParameterError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+        self.metadata = dict(self.metadata, render_fps=max(1, round(1.0 / self.dt)))
+        self._integrator = Integrator(system, self.eps, self.dt, self.substeps)
+        self._y_prev = np.zeros_like(self._integrator.y)
+        self._action_shape: tuple[int, ...] = (system.n_u,)
+        self._renderer: Any = None
+        self._last_info: dict[str, Any] = {}
+
+    # -- public attributes ---------------------------------------------------------------------
+    @property
+    def constraint_names(self) -> tuple[str, ...]:
+        """Names of the constraints :math:`\\bar h_j`, indexed by ``info["min_margin_constraint"]``."""
+        return tuple(self.system.constraint_names)
+
+    @property
+    def x(self) -> np.ndarray:
+        """The slow state (a copy)."""
+        return self._integrator.x.copy()
+
+    @property
+    def z(self) -> np.ndarray:
+        """The fast state (a copy)."""
+        return self._integrator.z.copy()
+
+    @property
+    def feedback(self) -> Feedback:
+        """The stage feedback law (default: hold the action, ``u = a``)."""
+        return self._integrator.feedback
+
+    @property
+    def feedback_stats(self) -> np.ndarray:
+        """Statistics the feedback law accumulated over the last step (``integrate.STAT_*``)."""
+        return self._integrator.stats.copy()
+
+    def set_feedback(self, feedback: Feedback | None) -> None:
+        """Install a state-feedback law ``u = k(x, z, a)`` evaluated at every integrator stage.
+
+        ``None`` restores the default (the action is the input). The safety-filter wrapper uses
+        this to re-evaluate the filter on the current slow state inside the step.
+        """
+        if feedback is None:
+            feedback = HOLD
+        if not isinstance(feedback, Feedback):
+            raise TypeError(
+                f"set_feedback expects an sp_gym.integrate.Feedback or None, got {type(feedback)!r};"
+                " wrap a Python callable with sp_gym.integrate.python_feedback"
+            )
+        y = self._integrator.y.copy()
+        self._integrator.set_feedback(feedback)
+        self._integrator.y[:] = y
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset; ``options={"state": y}`` sets the exact initial state ``y = (x, z)``.
+
+        Unknown option keys raise. Without ``"state"`` the initial state is drawn from the
+        env's seeded initial-state distribution.
+        """
+        super().reset(seed=seed)
+        options = {} if options is None else dict(options)
+        state = options.pop("state", None)
+        if options:
+            raise UnknownArgumentError(
+                f"{type(self).__name__}.reset got unknown option(s) {sorted(options)}; "
+                "the only option is 'state'"
+            )
+        if state is None:
+            y = self._initial_state(self.np_random)
+        else:
+            y = np.asarray(state, dtype=np.float64).reshape(-1)
+            n = self._integrator.y.shape[0]
+            if y.shape != (n,) or not np.all(np.isfinite(y)):
+                raise InvalidParameterError(
+                    f"options['state'] must be {n} finite numbers (x then z), got {state!r}"
+                )
+        self._integrator.y[:] = y
+        self._on_reset()
+        info = self._reset_info()
+        return self._observation(), info
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        a = self._check_action(action)
+        it = self._integrator
+        self._y_prev[:] = it.y
+        finite = it.step(a)
+        out = it.out
+        if not finite:
+            it.y[:] = self._y_prev
+            info = {
+                "eps": self.eps, "min_margin": -math.inf, "min_margin_constraint": -1,
+                "cost": 1.0, "h": math.nan, "V": math.nan, "u": it.u.copy(), "nonfinite": True,
+            }
+            self._last_info = info
+            return self._observation(), 0.0, True, False, info
+        margin = float(out[OUT_MARGIN])
+        info = {
+            "eps": self.eps,
+            "min_margin": margin,
+            "min_margin_constraint": int(out[OUT_ARGMIN]),
+            "cost": 1.0 if margin < -self.violation_tol else 0.0,
+            "h": float(out[OUT_H]),
+            "V": float(out[OUT_V]),
+            "u": it.u.copy(),
+            "nonfinite": False,
+        }
+        self._last_info = info
+        reward = self._reward(a)
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), reward, False, False, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. "
+                f'Set render_mode at initialization, e.g. gym.make("{self.spec.id if self.spec else type(self).__name__}", render_mode="rgb_array")'
+            )
+            return None
+        from sp_gym.envs.rendering import PygameRenderer
+
+        if self._renderer is None:
+            self._renderer = PygameRenderer(self.render_mode, fps=self.metadata["render_fps"])
+        return self._renderer.render(self._draw)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _check_action(self, action: Any) -> np.ndarray:
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidActionError(
+                f"{type(self).__name__}: action must be numeric with shape {self._action_shape}, "
+                f"got {action!r}"
+            ) from None
+        if a.shape != self._action_shape:
+            if a.size == self._action_shape[0] and a.ndim <= 1:
+                a = a.reshape(self._action_shape)
+            else:
+                raise InvalidActionError(
+                    f"{type(self).__name__}: action must have shape {self._action_shape}, got "
+                    f"shape {a.shape} ({action!r}); a batch of actions needs the vector env"
+                )
+        if not all(map(math.isfinite, a.tolist())):
+            raise InvalidActionError(
+                f"{type(self).__name__}: action must be finite, got {action!r}"
+            )
+        return a
+
+    def _reset_info(self) -> dict[str, Any]:
+        x = self._integrator.x
+        margins = np.empty(self.system.n_constraints)
+        self.system.kernels.constraint_values(x, self.system.p, margins)
+        j = int(np.argmin(margins))
+        h, _ = self.system.barrier(x)
+        return {"eps": self.eps, "min_margin": float(margins[j]), "min_margin_constraint": j,
+                "cost": 1.0 if margins[j] < -self.violation_tol else 0.0, "h": h}
+
+    def _on_reset(self) -> None:
+        """Hook for subclasses (e.g. the reduced model making ``z`` algebraic)."""
+
+    def _observation(self) -> np.ndarray:
+        return self._integrator.y.astype(np.float32)
+
+    # -- to implement ----------------------------------------------------------------------------
+    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        raise NotImplementedError
+
+    def _reward(self, a: np.ndarray) -> float:
+        raise NotImplementedError
+
+    def _draw(self, surface: Any) -> None:
+        raise NotImplementedError

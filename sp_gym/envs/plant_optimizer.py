@@ -1,0 +1,137 @@
+"""``sp_gym/PlantOptimizer-v0``: a plant driven by a primal-dual optimisation algorithm."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from sp_gym.envs.base import SlowFastEnv
+from sp_gym.errors import InvalidParameterError
+from sp_gym.systems.base import check_finite_positive, replace_params
+from sp_gym.systems.optimizer import PlantOptimizerSystem, PlantParams
+
+OPTIMIZERS = ("primal_dual", "exact")
+
+
+class PlantOptimizerEnv(SlowFastEnv):
+    """An integrator plant whose input is computed online by a primal-dual CBF-QP flow.
+
+    ## Description
+
+    The plant :math:`\\dot x = u` must stay in :math:`[0, 10]`. The action is the *desired*
+    input :math:`\\pi_{des}`; the fast system :math:`z = (u, \\lambda)` is the primal-dual
+    gradient flow of the CBF-QP :math:`\\min (u - \\pi_{des})^2` s.t.
+    :math:`h'(x)u + \\gamma h(x) - \\eta \\ge 0`, running ``1/eps`` times faster than the plant
+    (see :mod:`sp_gym.systems.optimizer`). The fast system *is* the safety filter: small ``eps``
+    tracks the exact CBF-QP, large ``eps`` lags and violates. ``optimizer="exact"`` replaces the
+    flow by the exact CBF-QP solution (the ``eps -> 0`` limit, the paper's baseline). The task
+    asks for :math:`x` to reach ``x_target = -2``, outside the safe set.
+
+    ## Action Space
+
+    | Num | Action     | Min | Max | Unit |
+    |-----|------------|-----|-----|------|
+    | 0   | pi_des     | -10 | 10  | 1/s  |
+
+    ## Observation Space
+
+    | Num | Observation               |
+    |-----|---------------------------|
+    | 0   | plant state x             |
+    | 1   | optimiser's input u       |
+    | 2   | multiplier lambda (>= 0)  |
+
+    ## Rewards
+
+    :math:`r = -(0.01 (x - x_{target})^2 + 0.001 a^2)`.
+
+    ## Starting State
+
+    :math:`x = 4 + U[-n, n]` (``n = init_noise``), :math:`z = (-3, 0)` (the paper's
+    :math:`z(0) = (\\pi_{des}, 0)` with :math:`\\pi_{des} = -3`). With ``optimizer="exact"``
+    ``z`` is the QP solution. ``reset(options={"state": [x, u, lambda]})`` sets it exactly.
+
+    ## Episode End
+
+    Non-finite state only; 1000 steps (10 s) via ``max_episode_steps``.
+
+    ## Arguments
+
+    | Argument        | Default          | Meaning                                           |
+    |-----------------|------------------|---------------------------------------------------|
+    | ``eps``         | ``0.05``         | time constant of the optimiser (s)                |
+    | ``optimizer``   | ``"primal_dual"``| or ``"exact"`` (CBF-QP; requires eps 0 or unset) |
+    | ``dt``          | ``0.01``         | control period (s)                                |
+    | ``substeps``    | ``2``            | minimal ETDRK4 sub-steps (more for small eps)    |
+    | ``x_target``    | ``-2.0``         | target of the task reward                         |
+    | ``init_noise``  | ``0.1``          | half-width of the initial x noise                 |
+    | ``violation_tol`` | ``1e-6``       | a violation is ``hbar < -violation_tol``          |
+    | ``render_mode`` | ``None``         | ``"human"`` or ``"rgb_array"``                   |
+    | ``**physical``  |                  | fields of ``PlantParams`` (gamma, eta, rho, ...)  |
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    def __init__(
+        self,
+        eps: float | None = None,
+        optimizer: str = "primal_dual",
+        dt: float = 0.01,
+        substeps: int = 2,
+        x_target: float = -2.0,
+        init_noise: float = 0.1,
+        violation_tol: float = 1e-6,
+        render_mode: str | None = None,
+        params: PlantParams | None = None,
+        **physical: Any,
+    ) -> None:
+        if optimizer not in OPTIMIZERS:
+            raise InvalidParameterError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}")
+        if optimizer == "exact":
+            if eps not in (None, 0, 0.0):
+                raise InvalidParameterError(
+                    f'optimizer="exact" is the eps -> 0 limit; leave eps unset or 0, got eps={eps!r}'
+                )
+            eps = 0.0
+        elif eps is None:
+            eps = 0.05
+        base = params if params is not None else PlantParams()
+        if not isinstance(base, PlantParams):
+            raise TypeError(f"params must be a PlantParams, got {type(base)!r}")
+        system = PlantOptimizerSystem(replace_params(base, physical, "PlantOptimizerEnv"))
+        super().__init__(system, eps=eps, dt=dt, substeps=substeps,
+                         violation_tol=violation_tol, render_mode=render_mode)
+        self.optimizer = optimizer
+        self.x_target = float(x_target)
+        if not np.isfinite(self.x_target):
+            raise InvalidParameterError(f"x_target must be finite, got {x_target!r}")
+        self.init_noise = check_finite_positive("init_noise", init_noise, allow_zero=True)
+        self.action_space = spaces.Box(-10.0, 10.0, shape=(1,), dtype=np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32)
+
+    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        n = self.init_noise
+        return np.array([4.0 + (rng.uniform(-n, n) if n > 0 else 0.0), -3.0, 0.0])
+
+    def _on_reset(self) -> None:
+        if self.eps == 0.0:  # the reduced model: z is the QP's KKT point for pi_des = u(0)
+            y = self._integrator.y
+            y[1:] = self.system.qp_solution(y[0], y[1])
+
+    def _reward(self, a: np.ndarray) -> float:
+        e = self._integrator.y[0] - self.x_target
+        return -(0.01 * e * e + 0.001 * a[0] * a[0])
+
+    def _draw(self, surface: Any) -> None:
+        from sp_gym.envs.rendering import draw_interval
+
+        prm = self.system.params
+        x, u, _lam = self._integrator.y
+        width = prm.x_hi - prm.x_lo
+        draw_interval(surface, float(x), prm.x_lo, prm.x_hi,
+                      (prm.x_lo - 0.3 * width, prm.x_hi + 0.3 * width),
+                      unsafe=bool(x < prm.x_lo or x > prm.x_hi), target=self.x_target)

@@ -1,0 +1,429 @@
+r"""Planar 2-DoF robot arm driven by DC motors (paper section "Robotic Manipulator", Table I).
+
+Slow state :math:`x = (q, \omega) \in \mathbb{R}^4` (rad, rad/s), fast state :math:`z = I` (A),
+input :math:`u = V` (V):
+
+.. math::
+    \dot q = \omega, \qquad
+    \dot\omega = M(q)^{-1}\big(K_I I - B\omega - C(q,\omega)\omega - G(q)\big), \qquad
+    L \dot I = V - R I - K_\omega \omega,
+
+with :math:`L = \epsilon I_2` the inductance. The equilibrium is
+:math:`I_{eq} = R^{-1}(V - K_\omega\omega)` and the reduced model (eq. 9) is
+:math:`\dot\omega = M^{-1}(K_I R^{-1} V - B_f\omega - C\omega - G)`, :math:`B_f = B + K_I R^{-1}K_\omega`.
+
+Geometry: the arm moves in the vertical plane, gravity :math:`g` along :math:`-y`, :math:`q = 0`
+hangs straight down, :math:`q_1` is counter-clockwise from the :math:`-y` axis, and the end
+effector is :math:`p(q) = (l\sin q_1 + l\sin(q_1+q_2),\ -l\cos q_1 - l\cos(q_1+q_2))`. With identical
+links of mass :math:`m`, length :math:`l`, centre of mass at :math:`l_c` and inertia :math:`J` about
+it, the standard two-link terms are
+
+.. math::
+    M = \begin{bmatrix} 2J + m(2l_c^2 + l^2 + 2 l l_c\cos q_2) & J + m(l_c^2 + l l_c\cos q_2)\\
+        J + m(l_c^2 + l l_c\cos q_2) & J + m l_c^2\end{bmatrix},\quad
+    C\omega = \begin{bmatrix} -m l l_c\sin q_2\,(2\omega_1\omega_2 + \omega_2^2)\\
+        m l l_c \sin q_2\,\omega_1^2\end{bmatrix},\quad
+    G = m g\begin{bmatrix} (l_c + l)\sin q_1 + l_c\sin(q_1+q_2)\\ l_c\sin(q_1+q_2)\end{bmatrix}.
+
+Constraints (:math:`N_c = 9`): four joint limits :math:`\bar h_1 = q_1 - q_{min,1}`, ...,
+:math:`\bar h_4 = q_{max,2} - q_2`, and five obstacles
+:math:`\bar h_{4+k} = \|p(q) - c_k\|^2 - r^2`. The default barrier lifts each by the HOCBF
+:math:`h_j = \nabla\bar h_j^\top\omega + \gamma\bar h_j` and aggregates by log-sum-exp with
+:math:`\rho`. The boundary layer :math:`dI/d\tau = -R\tilde I` has
+:math:`U = |\tilde I|^2/2`, :math:`b_1 = b_2 = 1/2`, :math:`b_3 = R`, :math:`b_4 = 1`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+import numpy as np
+
+from sp_gym._jit import njit
+from sp_gym.errors import InvalidParameterError
+from sp_gym.safety.barriers import hocbf_lift, soft_min_update
+from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
+
+DEG = math.pi / 180.0
+
+_OBSTACLES: tuple[tuple[float, float], ...] = (
+    (1.1, -1.7), (2.2, 0.0), (1.9, 0.6), (1.3, 1.7), (-0.4, 2.1),
+)
+
+# Indices into the packed parameter vector.
+_M, _L, _LC, _J, _G, _B, _R, _KI, _KW = 0, 1, 2, 3, 4, 5, 6, 7, 8
+_QMIN1, _QMIN2, _QMAX1, _QMAX2, _GAMMA, _RHO, _RADIUS, _NOBS, _C0 = (
+    9, 10, 11, 12, 13, 14, 15, 16, 17,
+)
+
+
+@dataclass(frozen=True)
+class ArmParams:
+    """Physical and barrier parameters of the arm (defaults: paper Table I, DESIGN 4.2).
+
+    Attributes:
+        m: link mass (kg). l: link length (m). lc: distance of the centre of mass from the joint
+        (m). J: link inertia about its centre of mass (kg m^2). g: gravity (m/s^2).
+        b: joint viscous damping (N m s/rad). R: motor resistance (Ohm). K_I: torque constant
+        (N m/A). K_w: back-EMF constant (V s/rad).
+        q_min, q_max: joint limits (rad). obstacle_centres: workspace centres (m).
+        obstacle_radius: (m). hocbf_gamma: :math:`\\gamma` of the HOCBF lift (1/s).
+        rho: log-sum-exp sharpness.
+    """
+
+    m: float = 0.5
+    l: float = 1.0  # noqa: E741
+    lc: float = 0.5
+    J: float = 0.167
+    g: float = 9.81
+    b: float = 0.5
+    R: float = 0.6
+    K_I: float = 0.4
+    K_w: float = 0.4
+    q_min: tuple[float, float] = (0.0, -80.0 * DEG)
+    q_max: tuple[float, float] = (185.0 * DEG, 80.0 * DEG)
+    obstacle_centres: tuple[tuple[float, float], ...] = field(default=_OBSTACLES)
+    obstacle_radius: float = 0.3
+    hocbf_gamma: float = 10.0
+    rho: float = 50.0
+
+    def __post_init__(self) -> None:
+        for name in ("m", "l", "lc", "J", "R", "K_I", "K_w", "obstacle_radius", "hocbf_gamma", "rho"):
+            check_finite_positive(name, getattr(self, name))
+        for name in ("g", "b"):
+            check_finite_positive(name, getattr(self, name), allow_zero=True)
+        qmin, qmax = np.asarray(self.q_min, float), np.asarray(self.q_max, float)
+        if qmin.shape != (2,) or qmax.shape != (2,) or not np.all(qmin < qmax):
+            raise InvalidParameterError(
+                f"q_min and q_max must be pairs (rad) with q_min < q_max, got {self.q_min}, {self.q_max}"
+            )
+        c = np.asarray(self.obstacle_centres, float)
+        if c.ndim != 2 or c.shape[1] != 2 or not np.all(np.isfinite(c)):
+            raise InvalidParameterError(
+                f"obstacle_centres must be a sequence of finite (x, y) pairs, got {self.obstacle_centres}"
+            )
+
+    def pack(self) -> np.ndarray:
+        c = np.asarray(self.obstacle_centres, float).reshape(-1)
+        head = [self.m, self.l, self.lc, self.J, self.g, self.b, self.R, self.K_I, self.K_w,
+                self.q_min[0], self.q_min[1], self.q_max[0], self.q_max[1],
+                self.hocbf_gamma, self.rho, self.obstacle_radius, len(self.obstacle_centres)]
+        return np.concatenate([np.asarray(head, float), c])
+
+
+@njit
+def mass_matrix(q2, p):
+    """Entries ``(M11, M12, M22)`` of :math:`M(q)` (depends on :math:`q_2` only)."""
+    m, l, lc, J = p[_M], p[_L], p[_LC], p[_J]
+    c2 = math.cos(q2)
+    m22 = J + m * lc * lc
+    m12 = m22 + m * l * lc * c2
+    m11 = 2.0 * J + m * (2.0 * lc * lc + l * l + 2.0 * l * lc * c2)
+    return m11, m12, m22
+
+
+@njit
+def gravity(q1, q2, p):
+    """:math:`G(q)`, the gradient of the potential energy."""
+    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
+    s12 = math.sin(q1 + q2)
+    return m * g * ((lc + l) * math.sin(q1) + lc * s12), m * g * lc * s12
+
+
+@njit
+def _accel(x, tau1, tau2, p, out):
+    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included)."""
+    q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
+    m11, m12, m22 = mass_matrix(q2, p)
+    hc = -p[_M] * p[_L] * p[_LC] * math.sin(q2)
+    g1, g2 = gravity(q1, q2, p)
+    r1 = tau1 - hc * (2.0 * w1 * w2 + w2 * w2) - g1
+    r2 = tau2 + hc * w1 * w1 - g2
+    det = m11 * m22 - m12 * m12
+    out[0] = w1
+    out[1] = w2
+    out[2] = (m22 * r1 - m12 * r2) / det
+    out[3] = (m11 * r2 - m12 * r1) / det
+
+
+@njit
+def slow(x, z, u, p, out):  # noqa: ARG001
+    b, ki = p[_B], p[_KI]
+    _accel(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], p, out)
+
+
+@njit
+def fast(z, x, u, p, out):
+    r, kw = p[_R], p[_KW]
+    out[0] = u[0] - r * z[0] - kw * x[2]
+    out[1] = u[1] - r * z[1] - kw * x[3]
+
+
+@njit
+def z_eq(x, u, p, out):
+    r, kw = p[_R], p[_KW]
+    out[0] = (u[0] - kw * x[2]) / r
+    out[1] = (u[1] - kw * x[3]) / r
+
+
+@njit
+def reduced_affine(x, p, f0, G):  # noqa: N803
+    bf = p[_B] + p[_KI] * p[_KW] / p[_R]
+    _accel(x, -bf * x[2], -bf * x[3], p, f0)
+    m11, m12, m22 = mass_matrix(x[1], p)
+    det = m11 * m22 - m12 * m12
+    k = p[_KI] / p[_R] / det
+    G[0, 0] = 0.0
+    G[0, 1] = 0.0
+    G[1, 0] = 0.0
+    G[1, 1] = 0.0
+    G[2, 0] = k * m22
+    G[2, 1] = -k * m12
+    G[3, 0] = -k * m12
+    G[3, 1] = k * m11
+
+
+@njit
+def end_effector(q1, q2, p):
+    """:math:`p(q)` in metres."""
+    l = p[_L]  # noqa: E741
+    return l * (math.sin(q1) + math.sin(q1 + q2)), -l * (math.cos(q1) + math.cos(q1 + q2))
+
+
+@njit
+def n_constraints(p):
+    return 4 + int(p[_NOBS])
+
+
+@njit
+def constraint_values(x, p, out):
+    q1, q2 = x[0], x[1]
+    out[0] = q1 - p[_QMIN1]
+    out[1] = p[_QMAX1] - q1
+    out[2] = q2 - p[_QMIN2]
+    out[3] = p[_QMAX2] - q2
+    px, py = end_effector(q1, q2, p)
+    r2 = p[_RADIUS] * p[_RADIUS]
+    for k in range(int(p[_NOBS])):
+        dx = px - p[_C0 + 2 * k]
+        dy = py - p[_C0 + 2 * k + 1]
+        out[4 + k] = dx * dx + dy * dy - r2
+
+
+@njit
+def constraints_q(q1, q2, p, val, grad, hess):
+    """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
+    l = p[_L]  # noqa: E741
+    s1, c1 = math.sin(q1), math.cos(q1)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    px, py = l * (s1 + s12), -l * (c1 + c12)
+    # Jacobian of p(q) and second derivatives d2p_k / dq_a dq_b.
+    j00, j01 = l * (c1 + c12), l * c12
+    j10, j11 = l * (s1 + s12), l * s12
+    hx00, hx01, hx11 = -l * (s1 + s12), -l * s12, -l * s12
+    hy00, hy01, hy11 = l * (c1 + c12), l * c12, l * c12
+    signs = (1.0, -1.0, 1.0, -1.0)
+    offs = (-p[_QMIN1], p[_QMAX1], -p[_QMIN2], p[_QMAX2])
+    for j in range(4):
+        a = j // 2
+        val[j] = signs[j] * (q1 if a == 0 else q2) + offs[j]
+        grad[j, 0] = signs[j] if a == 0 else 0.0
+        grad[j, 1] = signs[j] if a == 1 else 0.0
+        hess[j, 0, 0] = 0.0
+        hess[j, 0, 1] = 0.0
+        hess[j, 1, 0] = 0.0
+        hess[j, 1, 1] = 0.0
+    r2 = p[_RADIUS] * p[_RADIUS]
+    for k in range(int(p[_NOBS])):
+        j = 4 + k
+        dx = px - p[_C0 + 2 * k]
+        dy = py - p[_C0 + 2 * k + 1]
+        val[j] = dx * dx + dy * dy - r2
+        grad[j, 0] = 2.0 * (j00 * dx + j10 * dy)
+        grad[j, 1] = 2.0 * (j01 * dx + j11 * dy)
+        hess[j, 0, 0] = 2.0 * (j00 * j00 + j10 * j10 + dx * hx00 + dy * hy00)
+        hess[j, 0, 1] = 2.0 * (j00 * j01 + j10 * j11 + dx * hx01 + dy * hy01)
+        hess[j, 1, 0] = hess[j, 0, 1]
+        hess[j, 1, 1] = 2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11)
+
+
+@njit
+def constraints(x, p, out, grad):
+    n_c = n_constraints(p)
+    g2 = np.empty((n_c, 2))
+    h2 = np.empty((n_c, 2, 2))
+    constraints_q(x[0], x[1], p, out, g2, h2)
+    for j in range(n_c):
+        grad[j, 0] = g2[j, 0]
+        grad[j, 1] = g2[j, 1]
+        grad[j, 2] = 0.0
+        grad[j, 3] = 0.0
+
+
+@njit
+def hocbf_values(x, p, h_out, grad_out):
+    """The lifted constraints :math:`h_j(q, \\omega)` ``(N_c,)`` and gradients ``(N_c, 4)``."""
+    n_c = n_constraints(p)
+    val = np.empty(n_c)
+    g2 = np.empty((n_c, 2))
+    h2 = np.empty((n_c, 2, 2))
+    constraints_q(x[0], x[1], p, val, g2, h2)
+    hocbf_lift(val, g2, h2, x[2:4], p[_GAMMA], h_out, grad_out)
+
+
+@njit
+def barrier(x, p, grad):
+    """HOCBF-lifted, log-sum-exp-aggregated barrier :math:`h(q, \\omega)` and its gradient.
+
+    Fused and allocation-free (streaming soft minimum); equal to
+    ``soft_min(hocbf_values(x))``, which the tests check.
+    """
+    q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
+    gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]  # noqa: E741
+    m = math.inf
+    s = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    g3 = 0.0
+    # joint limits: hbar = +-(q_a - bound), gradient +-e_a, zero Hessian
+    for j in range(4):
+        sign = 1.0 if j % 2 == 0 else -1.0
+        if j < 2:
+            v = sign * (q1 - (p[_QMIN1] if j == 0 else p[_QMAX1]))
+            hj = sign * w1 + gamma * v
+            d0, d1, d2, d3 = gamma * sign, 0.0, sign, 0.0
+        else:
+            v = sign * (q2 - (p[_QMIN2] if j == 2 else p[_QMAX2]))
+            hj = sign * w2 + gamma * v
+            d0, d1, d2, d3 = 0.0, gamma * sign, 0.0, sign
+        m, s, a, b = soft_min_update(m, s, hj, rho)
+        g0 = a * g0 + b * d0
+        g1 = a * g1 + b * d1
+        g2 = a * g2 + b * d2
+        g3 = a * g3 + b * d3
+    s1, c1 = math.sin(q1), math.cos(q1)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    px, py = l * (s1 + s12), -l * (c1 + c12)
+    j00, j01 = l * (c1 + c12), l * c12
+    j10, j11 = l * (s1 + s12), l * s12
+    hx00, hx01, hx11 = -l * (s1 + s12), -l * s12, -l * s12
+    hy00, hy01, hy11 = l * (c1 + c12), l * c12, l * c12
+    r2 = p[_RADIUS] * p[_RADIUS]
+    for k in range(int(p[_NOBS])):
+        dx = px - p[_C0 + 2 * k]
+        dy = py - p[_C0 + 2 * k + 1]
+        v = dx * dx + dy * dy - r2
+        ga = 2.0 * (j00 * dx + j10 * dy)
+        gb = 2.0 * (j01 * dx + j11 * dy)
+        haa = 2.0 * (j00 * j00 + j10 * j10 + dx * hx00 + dy * hy00)
+        hab = 2.0 * (j00 * j01 + j10 * j11 + dx * hx01 + dy * hy01)
+        hbb = 2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11)
+        hj = ga * w1 + gb * w2 + gamma * v
+        m, s, a, b = soft_min_update(m, s, hj, rho)
+        g0 = a * g0 + b * (haa * w1 + hab * w2 + gamma * ga)
+        g1 = a * g1 + b * (hab * w1 + hbb * w2 + gamma * gb)
+        g2 = a * g2 + b * ga
+        g3 = a * g3 + b * gb
+    grad[0] = g0 / s
+    grad[1] = g1 / s
+    grad[2] = g2 / s
+    grad[3] = g3 / s
+    return m - math.log(s) / rho
+
+
+@njit
+def slow_jac_z(x, p, B):  # noqa: N803
+    m11, m12, m22 = mass_matrix(x[1], p)
+    k = p[_KI] / (m11 * m22 - m12 * m12)
+    B[0, 0] = 0.0
+    B[0, 1] = 0.0
+    B[1, 0] = 0.0
+    B[1, 1] = 0.0
+    B[2, 0] = k * m22
+    B[2, 1] = -k * m12
+    B[3, 0] = -k * m12
+    B[3, 1] = k * m11
+
+
+@njit
+def switch_function(z, x, z_ref, p):  # noqa: ARG001
+    return 1.0
+
+
+@njit
+def project_fast(z, p):  # noqa: ARG001
+    pass
+
+
+@njit
+def pd_voltage(x, q_target, kp, kd, p, out):
+    """The paper's nominal: PD with gravity compensation mapped to voltage through the reduced model.
+
+    :math:`V = R K_I^{-1}(K_p(q_t - q) - K_d\\omega + G(q)) + K_\\omega\\omega`.
+    """
+    g1, g2 = gravity(x[0], x[1], p)
+    s = p[_R] / p[_KI]
+    out[0] = s * (kp * (q_target[0] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2]
+    out[1] = s * (kp * (q_target[1] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3]
+
+
+@njit
+def energy(x, p):
+    """Mechanical energy :math:`\\tfrac12\\omega^\\top M\\omega + P(q)` (J), zero of P at q = 0."""
+    m11, m12, m22 = mass_matrix(x[1], p)
+    w1, w2 = x[2], x[3]
+    kin = 0.5 * (m11 * w1 * w1 + 2.0 * m12 * w1 * w2 + m22 * w2 * w2)
+    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
+    c1, c12 = math.cos(x[0]), math.cos(x[0] + x[1])
+    pot = m * g * (-lc * c1) + m * g * (-l * c1 - lc * c12) + m * g * (lc + l + lc)
+    return kin + pot
+
+
+class ArmSystem(SlowFastSystem):
+    """2-DoF arm + DC motors; ``eps`` is the motor inductance :math:`L` (H)."""
+
+    name: ClassVar[str] = "arm"
+    n_x: ClassVar[int] = 4
+    n_z: ClassVar[int] = 2
+    n_u: ClassVar[int] = 2
+    kernels: ClassVar[SystemKernels] = SystemKernels(
+        slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
+        constraint_values=constraint_values, constraints=constraints, barrier=barrier,
+        project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+    )
+    default_alpha: ClassVar[float] = 10.0
+    default_eta: ClassVar[float] = 0.1
+
+    def __init__(self, params: ArmParams | None = None) -> None:
+        super().__init__(params if params is not None else ArmParams())
+        n_obs = len(self.params.obstacle_centres)
+        self._names = ("q1>=q1_min", "q1<=q1_max", "q2>=q2_min", "q2<=q2_max") + tuple(
+            f"obstacle_{k + 1}" for k in range(n_obs)
+        )
+
+    @property
+    def constraint_names(self) -> tuple[str, ...]:  # type: ignore[override]
+        return self._names
+
+    @property
+    def lyapunov_P(self) -> np.ndarray:  # noqa: N802
+        """:math:`U(\\tilde I) = \\tilde I^\\top P \\tilde I` with :math:`P = I/2`."""
+        return 0.5 * np.eye(2)
+
+    @property
+    def fast_diag(self) -> np.ndarray:
+        return np.full(2, -self.params.R)
+
+    def end_effector(self, q: np.ndarray) -> np.ndarray:
+        return np.array(end_effector(float(q[0]), float(q[1]), self.p))
+
+    def energy(self, x: np.ndarray) -> float:
+        return float(energy(np.asarray(x, float), self.p))
+
+    def pd_voltage(self, x: np.ndarray, q_target: np.ndarray, kp: float = 10.0, kd: float = 4.0) -> np.ndarray:
+        out = np.empty(2)
+        pd_voltage(np.asarray(x, float), np.asarray(q_target, float), kp, kd, self.p, out)
+        return out

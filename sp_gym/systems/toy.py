@@ -1,0 +1,126 @@
+r"""The paper's 2-D illustration of Theorem 1 (DESIGN 4.1).
+
+.. math::
+    \dot x = z - x, \qquad \epsilon \dot z = u + x - z,
+
+with :math:`z^{eq}(x, u) = u + x`, reduced model :math:`\dot x = u`, safe set
+:math:`S_x = \{|x| \le \beta\}` and barrier :math:`h(x) = \beta^2 - x^2`. The boundary layer
+:math:`d\tilde z/d\tau = -\tilde z` has :math:`U(\tilde z) = \tilde z^2/2` with
+:math:`b_1 = b_2 = 1/2`, :math:`b_3 = b_4 = 1`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from sp_gym._jit import njit
+from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
+
+
+@dataclass(frozen=True)
+class ToyParams:
+    """Parameters of the toy system.
+
+    Attributes:
+        beta: half-width of the safe interval :math:`|x| \\le \\beta` (dimensionless).
+    """
+
+    beta: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_finite_positive("beta", self.beta)
+
+    def pack(self) -> np.ndarray:
+        return np.array([self.beta], dtype=np.float64)
+
+
+@njit
+def slow(x, z, u, p, out):  # noqa: ARG001
+    out[0] = z[0] - x[0]
+
+
+@njit
+def fast(z, x, u, p, out):  # noqa: ARG001
+    out[0] = u[0] + x[0] - z[0]
+
+
+@njit
+def z_eq(x, u, p, out):  # noqa: ARG001
+    out[0] = u[0] + x[0]
+
+
+@njit
+def reduced_affine(x, p, f0, G):  # noqa: ARG001, N803
+    f0[0] = 0.0
+    G[0, 0] = 1.0
+
+
+@njit
+def constraint_values(x, p, out):
+    out[0] = p[0] * p[0] - x[0] * x[0]
+
+
+@njit
+def constraints(x, p, out, grad):
+    out[0] = p[0] * p[0] - x[0] * x[0]
+    grad[0, 0] = -2.0 * x[0]
+
+
+@njit
+def barrier(x, p, grad):
+    grad[0] = -2.0 * x[0]
+    return p[0] * p[0] - x[0] * x[0]
+
+
+@njit
+def slow_jac_z(x, p, B):  # noqa: ARG001, N803
+    B[0, 0] = 1.0
+
+
+@njit
+def switch_function(z, x, z_ref, p):  # noqa: ARG001
+    return 1.0
+
+
+@njit
+def project_fast(z, p):  # noqa: ARG001
+    pass
+
+
+@njit
+def nominal_policy(x):
+    """The paper's nominal :math:`\\pi_{des}(x) = 2\\sin x`."""
+    return 2.0 * np.sin(x)
+
+
+class ToySystem(SlowFastSystem):
+    """The 2-D toy slow-fast system (paper, illustration of Theorem 1)."""
+
+    name: ClassVar[str] = "toy"
+    n_x: ClassVar[int] = 1
+    n_z: ClassVar[int] = 1
+    n_u: ClassVar[int] = 1
+    constraint_names: ClassVar[tuple[str, ...]] = ("|x|<=beta",)
+    kernels: ClassVar[SystemKernels] = SystemKernels(
+        slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
+        constraint_values=constraint_values, constraints=constraints, barrier=barrier,
+        project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+    )
+    #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.
+    default_alpha: ClassVar[float] = 1.0
+    default_eta: ClassVar[float] = 0.1
+
+    def __init__(self, params: ToyParams | None = None) -> None:
+        super().__init__(params if params is not None else ToyParams())
+
+    @property
+    def lyapunov_P(self) -> np.ndarray:  # noqa: N802
+        """:math:`U(\\tilde z) = \\tilde z^\\top P \\tilde z` with :math:`P = 1/2`."""
+        return np.array([[0.5]])
+
+    @property
+    def fast_diag(self) -> np.ndarray:
+        return np.array([-1.0])
