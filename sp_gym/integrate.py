@@ -35,8 +35,8 @@ from sp_gym._jit import is_compiled, njit, njit_nocache
 from sp_gym.systems.base import SlowFastSystem
 
 #: Layout of the feedback statistics array that filters accumulate into during a step.
-STAT_EVALS, STAT_INTERVENED, STAT_FALLBACK, STAT_MAX_CORRECTION = 0, 1, 2, 3
-N_STATS = 4
+STAT_EVALS, STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK, STAT_MAX_CORRECTION = 0, 1, 2, 3, 4
+N_STATS = 5
 
 
 @njit
@@ -125,7 +125,7 @@ def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> i
 
 
 @njit
-def _hold(x, z, a, fp, u_out, stats):  # noqa: ARG001
+def _hold(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
     for i in range(u_out.shape[0]):
         u_out[i] = a[i]
 
@@ -139,8 +139,10 @@ class Feedback:
     """A state-feedback law :math:`u = k(x, z, a)` evaluated at the integrator's stages.
 
     Attributes:
-        kernel: ``kernel(x, z, a, params, u_out, stats)`` writes ``u`` into ``u_out`` and may
-            accumulate statistics into ``stats`` (layout ``STAT_*``). Compiled for speed; a plain
+        kernel: ``kernel(x, z, a, p, params, u_out, stats)`` writes ``u`` into ``u_out`` and may
+            accumulate statistics into ``stats`` (layout ``STAT_*``); ``p`` is the system's packed
+            parameter vector. ``params`` is a writable copy: entries past the law's own parameters
+            may serve as allocation-free scratch. Compiled for speed; a plain
             Python function works too (uncompiled stepper).
         params: float64 parameter vector passed to the kernel.
         name: short description.
@@ -167,7 +169,7 @@ HOLD = Feedback(_hold, np.zeros(0), "hold")
 def python_feedback(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], Any], n_u: int) -> Feedback:
     """Wrap a Python callable ``fn(x, z, a) -> u`` as a :class:`Feedback` (uncompiled stepper)."""
 
-    def kernel(x, z, a, fp, u_out, stats):  # noqa: ARG001
+    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
         u = np.asarray(fn(x, z, a), dtype=np.float64).reshape(-1)
         if u.shape != (n_u,):
             raise ValueError(f"feedback {fn!r} returned shape {u.shape}, expected ({n_u},)")
@@ -248,7 +250,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
             # -- the nonlinear remainder N at the stage ----------------------------------------
             kx = kx1 if s == 0 else (kx2 if s == 1 else (kx3 if s == 2 else kx4))
             kz = kz1 if s == 0 else (kz2 if s == 1 else (kz3 if s == 2 else kz4))
-            fb(xs, zs, a, fp, u, stats)
+            fb(xs, zs, a, p, fp, u, stats)
             if stiff:
                 slow(xs, zs, u, p, kx)
                 for i in range(n_x):
@@ -357,7 +359,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
                     finite = False
             if not finite:
                 return best, arg, False
-        fb(x, z, a, fp, u, stats)
+        fb(x, z, a, p, fp, u, stats)
         if not stiff:
             z_eq(x, u, p, z)
         finite = True
@@ -530,6 +532,24 @@ class Integrator:
         self._step, _ = get_stepper(self.system, feedback)
         self.layout = Layout(self.system, feedback.params.shape[0])
         self.ctx = self.layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params)
+        o = self.layout.offsets["out"]
+        self.out = self.ctx[o:o + OUT_U + self.system.n_u]
+        self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]
+        self.u = self.out[OUT_U:]
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["_step"]  # compiled closures are rebuilt, not pickled
+        for view in ("x", "z", "out", "stats", "u"):
+            del state[view]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._step, _ = get_stepper(self.system, self.feedback)
+        n_x = self.system.n_x
+        self.x = self.y[:n_x]
+        self.z = self.y[n_x:]
         o = self.layout.offsets["out"]
         self.out = self.ctx[o:o + OUT_U + self.system.n_u]
         self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]

@@ -76,6 +76,9 @@ class PlantOptimizerEnv(SlowFastEnv):
     * v0: initial version.
     """
 
+    #: The action is the optimiser's *desired* input; its fast system is itself the filter.
+    supports_cbf_filter = False
+
     def __init__(
         self,
         eps: float | None = None,

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -416,6 +416,13 @@ class ArmSystem(SlowFastSystem):
     @property
     def fast_diag(self) -> np.ndarray:
         return np.full(2, -self.params.R)
+
+    def barrier_components(self, x: Any) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
+        """The 9 HOCBFs :math:`h_j = \\nabla\\bar h_j^\\top\\omega + \\gamma\\bar h_j` and gradients."""
+        h = np.empty(self.n_constraints)
+        g = np.empty((self.n_constraints, 4))
+        hocbf_values(self._vec(x, 4, "x"), self.p, h, g)
+        return h, g
 
     def end_effector(self, q: np.ndarray) -> np.ndarray:
         return np.array(end_effector(float(q[0]), float(q[1]), self.p))

@@ -205,6 +205,14 @@ class SlowFastSystem:
         h = self.kernels.barrier(self._vec(x, self.n_x, "x"), self.p, grad)
         return float(h), grad
 
+    def barrier_components(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The individual barriers :math:`h_j(x)` ``(N,)`` and gradients ``(N, n_x)``.
+
+        The default barrier aggregates these (or equals the only one). For relative-degree-one
+        constraints they are the constraints themselves; the arm returns its HOCBFs.
+        """
+        return self.constraints(x)
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.params!r})"
 

@@ -1,0 +1,503 @@
+r"""CBF safety filters for control-affine reduced models (pure math; no gymnasium).
+
+For the reduced model :math:`\dot x = f_0(x) + G(x)u` and a barrier :math:`h`, the robust CBF
+condition of Assumption 3,
+
+.. math:: \nabla h(x)^\top (f_0(x) + G(x)u) + \alpha(h(x)) - \eta \ge 0,
+          \qquad \alpha(h) = \alpha\,h,
+
+is affine in the input: :math:`a(x) + b(x)^\top u \ge 0` with
+:math:`a = \nabla h^\top f_0 + \alpha h - \eta` and :math:`b = G^\top\nabla h`. Every filter here
+returns :math:`u = u_{des} + \lambda\,b` with :math:`\psi = a + b^\top u_{des}`:
+
+========================= ================================================================
+``"qp"``                  exact min-norm projection (the CBF-QP
+                          :math:`\min_u \|u - u_{des}\|^2` s.t. :math:`a + b^\top u \ge 0`):
+                          :math:`\lambda = \max(0, -\psi)/\|b\|^2`
+``"half_sontag"``         smooth (Cohen et al. 2023):
+                          :math:`\lambda = (-\psi + \sqrt{\psi^2 + \sigma\|b\|^4})/(2\|b\|^2)`
+``"softplus"``            smooth: :math:`\lambda = \sigma\ln(1 + e^{-\psi/(\sigma\|b\|^2)})`
+========================= ================================================================
+
+Both smooth filters satisfy the condition strictly, are :math:`C^\infty` in :math:`u_{des}` and
+tend to ``"qp"`` as :math:`\sigma \to 0`. :class:`OSQPFilter` solves the QP with several
+constraints (e.g. the HOCBFs without aggregation) and/or input bounds.
+
+**Status and fallback.** Every call reports a :class:`FilterStatus`. Where no input can satisfy
+the condition (``b = 0`` and ``a < 0``; or an infeasible QP) the filter returns the
+*least-violating* input (for one constraint with ``b = 0`` every input violates equally, so the
+nominal is kept; for the OSQP filter, the input minimising the total violation within the bounds)
+with status ``INFEASIBLE``. Where the barrier or model is not finite, or a solver fails, the
+nominal input is returned with status ``FALLBACK``. Nothing is raised mid-episode; the wrappers
+count both.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any
+
+import numpy as np
+
+from sp_gym._jit import is_compiled, njit, njit_nocache
+from sp_gym.errors import InvalidParameterError, SolverError
+from sp_gym.integrate import (
+    STAT_EVALS,
+    STAT_FALLBACK,
+    STAT_INFEASIBLE,
+    STAT_INTERVENED,
+    STAT_MAX_CORRECTION,
+    Feedback,
+)
+from sp_gym.systems.base import SlowFastSystem, check_finite_positive
+
+METHODS: tuple[str, ...] = ("qp", "half_sontag", "softplus")
+_METHOD_CODE = {name: i for i, name in enumerate(METHODS)}
+
+
+class FilterStatus(IntEnum):
+    """Outcome of one filter evaluation."""
+
+    SOLVED = 0  #: the nominal satisfied the condition and was kept (up to smoothing)
+    INTERVENED = 1  #: the input was corrected
+    INFEASIBLE = 2  #: no input satisfies the condition; least-violating input returned
+    FALLBACK = 3  #: non-finite model/barrier or solver failure; the nominal was returned
+
+
+@dataclass(frozen=True)
+class FilterResult:
+    """Applied input and diagnostics of one filter evaluation.
+
+    Attributes:
+        u: the applied input.
+        status: a :class:`FilterStatus`.
+        correction: :math:`\\|u - u_{des}\\|`.
+        residual: :math:`\\min_j (a_j + b_j^\\top u)` of the enforced condition(s) (``>= 0``
+            up to solver tolerance when feasible).
+    """
+
+    u: np.ndarray
+    status: FilterStatus
+    correction: float
+    residual: float
+
+    @property
+    def found(self) -> bool:
+        """Whether the returned input satisfies the condition (status SOLVED or INTERVENED)."""
+        return self.status <= FilterStatus.INTERVENED
+
+    @property
+    def intervened(self) -> bool:
+        return self.status != FilterStatus.SOLVED
+
+
+@njit
+def filter_multiplier(psi, bb, method, sigma):
+    """The multiplier :math:`\\lambda` of ``u = u_des + lambda b`` (see the module table).
+
+    Args:
+        psi: :math:`a + b^\\top u_{des}`.
+        bb: :math:`\\|b\\|^2 > 0`.
+        method: 0 ``qp``, 1 ``half_sontag``, 2 ``softplus``.
+        sigma: smoothing :math:`\\sigma > 0` (unused by ``qp``).
+    """
+    if method == 0:
+        return max(0.0, -psi) / bb
+    if method == 1:
+        r = math.sqrt(psi * psi + sigma * bb * bb)
+        if psi > 0.0:  # rationalised: no cancellation for large positive psi
+            return sigma * bb / (2.0 * (psi + r))
+        return (r - psi) / (2.0 * bb)
+    t = -psi / (sigma * bb)
+    sp = max(t, 0.0) + math.log1p(math.exp(-abs(t)))
+    return sigma * sp
+
+
+@njit
+def apply_filter(a, b, u_des, method, sigma, u_out):
+    """Filter one affine condition ``a + b.u >= 0``; returns ``(status, correction)``.
+
+    Writes the applied input into ``u_out``. Status codes as :class:`FilterStatus`.
+    """
+    n = u_des.shape[0]
+    bb = 0.0
+    psi = a
+    for i in range(n):
+        bb += b[i] * b[i]
+        psi += b[i] * u_des[i]
+    if not (math.isfinite(psi) and math.isfinite(bb)):
+        for i in range(n):
+            u_out[i] = u_des[i]
+        return 3, 0.0
+    if bb <= 1e-300:
+        for i in range(n):
+            u_out[i] = u_des[i]
+        return (0 if psi >= 0.0 else 2), 0.0
+    lam = filter_multiplier(psi, bb, method, sigma)
+    for i in range(n):
+        u_out[i] = u_des[i] + lam * b[i]
+    corr = abs(lam) * math.sqrt(bb)
+    if method == 0:
+        return (1 if lam > 0.0 else 0), corr
+    return (1 if corr > 1e-9 * (1.0 + math.sqrt(bb)) else 0), corr
+
+
+@njit
+def action_nominal(x, a, p, nom, out):  # noqa: ARG001
+    """The default nominal: the action itself, ``u_des = a``."""
+    for i in range(out.shape[0]):
+        out[i] = a[i]
+
+
+# Layout of a filter feedback's parameter vector.
+_FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_HEAD = 0, 1, 2, 3, 4, 5
+
+
+def _build_filter_kernel(system_type: type[SlowFastSystem], barrier: Callable[..., Any],
+                         nominal: Callable[..., Any]) -> Callable[..., None]:
+    reduced_affine = system_type.kernels.reduced_affine
+    n_x, n_u = system_type.n_x, system_type.n_u
+    compiled = is_compiled(barrier) and is_compiled(nominal)
+
+    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+        """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
+        alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
+        n_nom = int(fp[_FP_NNOM])
+        nom = fp[_FP_HEAD:_FP_HEAD + n_nom]
+        o = _FP_HEAD + n_nom
+        f0 = fp[o:o + n_x]
+        o += n_x
+        gmat = fp[o:o + n_x * n_u].reshape((n_x, n_u))
+        o += n_x * n_u
+        grad = fp[o:o + n_x]
+        o += n_x
+        ud = fp[o:o + n_u]
+        o += n_u
+        b = fp[o:o + n_u]
+        nominal(x, a, p, nom, ud)
+        reduced_affine(x, p, f0, gmat)
+        h = barrier(x, p, grad)
+        av = alpha * h - eta
+        for i in range(n_x):
+            av += grad[i] * f0[i]
+        for j in range(n_u):
+            acc = 0.0
+            for i in range(n_x):
+                acc += gmat[i, j] * grad[i]
+            b[j] = acc
+        status, corr = apply_filter(av, b, ud, method, sigma, u_out)
+        stats[0] += 1.0  # STAT_EVALS
+        if status >= 1:
+            stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
+        if corr > stats[4]:
+            stats[4] = corr  # STAT_MAX_CORRECTION
+
+    return njit_nocache(kernel) if compiled else kernel
+
+
+_KERNELS: dict[tuple[Any, ...], Callable[..., None]] = {}
+
+
+def filter_feedback(system: SlowFastSystem, method: str = "qp", alpha: float | None = None,
+                    eta: float | None = None, sigma: float = 0.1,
+                    barrier: Callable[..., Any] | None = None,
+                    nominal: Callable[..., Any] | None = None,
+                    nominal_params: Any = ()) -> Feedback:
+    """A compiled stage feedback ``u = filter(x, nominal(x, a))`` on the reduced model.
+
+    Args:
+        system: the slow-fast system whose *reduced* model the filter is designed on.
+        method: ``"qp"``, ``"half_sontag"`` or ``"softplus"``.
+        alpha: class-K gain, :math:`\\alpha(h) = \\alpha h` (default: the system's).
+        eta: robustness margin :math:`\\eta \\ge 0` (default: the system's, 0.1).
+        sigma: smoothing of the smooth filters, ``> 0``.
+        barrier: a compiled kernel ``barrier(x, p, grad) -> h`` (default: the system's).
+        nominal: a compiled kernel ``nominal(x, a, p, nominal_params, out)`` producing
+            :math:`u_{des}` (default: the action, :func:`action_nominal`).
+        nominal_params: float parameters passed to ``nominal``.
+    """
+    method_code, alpha, eta, sigma = check_filter_args(system, method, alpha, eta, sigma)
+    barrier = barrier if barrier is not None else type(system).kernels.barrier
+    nominal = nominal if nominal is not None else action_nominal
+    key = (type(system), barrier, nominal)
+    if key not in _KERNELS:
+        _KERNELS[key] = _build_filter_kernel(type(system), barrier, nominal)
+    nom = np.asarray(nominal_params, dtype=np.float64).reshape(-1)
+    n_x, n_u = system.n_x, system.n_u
+    scratch = 2 * n_x + n_x * n_u + 2 * n_u
+    fp = np.concatenate([[alpha, eta, sigma, method_code, nom.shape[0]], nom, np.zeros(scratch)])
+    return Feedback(
+        _KERNELS[key], fp, f"cbf-{method}",
+        factory=filter_feedback,
+        factory_args=(system, method, alpha, eta, sigma, barrier if barrier is not type(system).kernels.barrier else None,
+                      nominal if nominal is not action_nominal else None, tuple(nom.tolist())),
+    )
+
+
+def check_filter_args(system: SlowFastSystem, method: str, alpha: float | None,
+                      eta: float | None, sigma: float) -> tuple[int, float, float, float]:
+    """Validate filter arguments; returns ``(method_code, alpha, eta, sigma)``."""
+    if method not in _METHOD_CODE:
+        raise InvalidParameterError(
+            f"unknown filter method {method!r}; choose one of {METHODS} (or use OSQPFilter for "
+            "several constraints / input bounds)"
+        )
+    alpha = check_finite_positive(
+        "alpha", alpha if alpha is not None else getattr(system, "default_alpha", 1.0))
+    eta = check_finite_positive(
+        "eta", eta if eta is not None else getattr(system, "default_eta", 0.1), allow_zero=True)
+    sigma = check_finite_positive("sigma", sigma)
+    return _METHOD_CODE[method], alpha, eta, sigma
+
+
+def cbf_condition(system: SlowFastSystem, x: Any, alpha: float, eta: float,
+                  barrier: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None,
+                  ) -> tuple[float, np.ndarray]:
+    """``(a(x), b(x))`` of the affine condition ``a + b.u >= 0`` (allocating; for analysis)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1)
+    f0, g = system.reduced_affine(x)
+    h, grad = barrier(x) if barrier is not None else system.barrier(x)
+    grad = np.asarray(grad, dtype=np.float64).reshape(-1)
+    return float(grad @ f0 + alpha * h - eta), g.T @ grad
+
+
+class CBFFilter:
+    """Closed-form CBF filter on a system's reduced model (one aggregated barrier).
+
+    Math: :math:`u = u_{des} + \\lambda(\\psi, \\|b\\|^2)\\,b` for the condition
+    :math:`a(x) + b(x)^\\top u \\ge 0` (module docstring).
+
+    Args:
+        system: the slow-fast system (its reduced model and default barrier are used).
+        method: ``"qp"``, ``"half_sontag"`` or ``"softplus"``.
+        alpha, eta, sigma: as :func:`filter_feedback`.
+        barrier: optional Python callable ``x -> (h, grad h)``; checked at construction.
+
+    Example:
+        >>> from sp_gym.systems import ToySystem
+        >>> f = CBFFilter(ToySystem(), "qp", alpha=1.0, eta=0.1)
+        >>> r = f([0.9], [2.0])
+        >>> bool(r.intervened), round(float(r.u[0]), 4)
+        (True, 0.0)
+    """
+
+    def __init__(self, system: SlowFastSystem, method: str = "qp", alpha: float | None = None,
+                 eta: float | None = None, sigma: float = 0.1,
+                 barrier: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None) -> None:
+        self.system = system
+        self.method = method
+        self._code, self.alpha, self.eta, self.sigma = check_filter_args(
+            system, method, alpha, eta, sigma)
+        self.barrier = barrier
+        if barrier is not None:
+            check_barrier(barrier, system)
+
+    def condition(self, x: Any) -> tuple[float, np.ndarray]:
+        """``(a(x), b(x))``."""
+        return cbf_condition(self.system, x, self.alpha, self.eta, self.barrier)
+
+    def __call__(self, x: Any, u_des: Any) -> FilterResult:
+        a, b = self.condition(x)
+        ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
+        if ud.shape != (self.system.n_u,):
+            raise InvalidParameterError(
+                f"u_des must have shape ({self.system.n_u},), got {np.shape(u_des)}")
+        u = np.empty_like(ud)
+        status, corr = apply_filter(a, b, ud, self._code, self.sigma, u)
+        return FilterResult(u, FilterStatus(status), float(corr), float(a + b @ u))
+
+
+def check_barrier(barrier: Callable[[np.ndarray], Any], system: SlowFastSystem,
+                  x: np.ndarray | None = None) -> None:
+    """Raise a clear error unless ``barrier(x)`` returns ``(float, grad of shape (n_x,))``."""
+    x = np.zeros(system.n_x) if x is None else np.asarray(x, float)
+    try:
+        out = barrier(x)
+        h, grad = out
+    except (TypeError, ValueError) as err:
+        raise InvalidParameterError(
+            f"barrier must be a callable x -> (h, grad h); calling it on x={x.tolist()} gave "
+            f"{err!r}") from None
+    grad = np.asarray(grad)
+    if grad.shape != (system.n_x,):
+        raise InvalidParameterError(
+            f"barrier gradient must have shape ({system.n_x},) (one entry per slow state of "
+            f"{type(system).__name__}), got shape {grad.shape}")
+    float(h)
+
+
+def python_filter_feedback(flt: CBFFilter | OSQPFilter,
+                           nominal: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                           ) -> Feedback:
+    """Stage feedback from a Python-level filter (uncompiled: slower, fully general)."""
+
+    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+        ud = a if nominal is None else np.asarray(nominal(x, a), float)
+        res = flt(x, ud)
+        u_out[:] = res.u
+        stats[STAT_EVALS] += 1.0
+        if res.status == FilterStatus.INTERVENED:
+            stats[STAT_INTERVENED] += 1.0
+        elif res.status == FilterStatus.INFEASIBLE:
+            stats[STAT_INFEASIBLE] += 1.0
+        elif res.status == FilterStatus.FALLBACK:
+            stats[STAT_FALLBACK] += 1.0
+        stats[STAT_MAX_CORRECTION] = max(stats[STAT_MAX_CORRECTION], res.correction)
+
+    return Feedback(kernel, np.zeros(0), f"python-{type(flt).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Several constraints and/or input bounds: OSQP
+# ---------------------------------------------------------------------------------------------
+
+
+class OSQPFilter:
+    """CBF-QP with several affine constraints and/or input bounds, solved by OSQP.
+
+    Math (``N`` conditions :math:`a_j + b_j^\\top u \\ge 0`, optional box):
+
+    .. math:: \\min_u \\tfrac12\\|u - u_{des}\\|^2 \\ \\text{s.t.}\\ B u \\ge -a,\\
+              -u_{max} \\le u \\le u_{max}.
+
+    The problem is set up once (fixed sparsity) and each call only updates ``q``, ``l`` and the
+    values of ``A`` (``update(q=..., l=..., Ax=...)``), warm-started. OSQP's default tolerances
+    leave constraint residuals of ~1e-3 on these small problems, so we use ``eps_abs = eps_rel =
+    1e-9`` with polishing. If OSQP reports the problem infeasible, a second QP (set up once)
+    returns the least-violating input: :math:`\\min \\sum_j s_j + 10^{-6}\\|u - u_{des}\\|^2`
+    s.t. :math:`Bu + s \\ge -a`, :math:`s \\ge 0`, box.
+
+    Args:
+        system: the slow-fast system.
+        alpha, eta: the condition's gain and margin.
+        u_max: optional symmetric input bound (scalar or per input).
+        components: ``True`` (default) enforces one condition per barrier component (the
+            system's ``barrier_components``, e.g. the arm's 9 HOCBFs without aggregation);
+            ``False`` the aggregated barrier only.
+    """
+
+    def __init__(self, system: SlowFastSystem, alpha: float | None = None,
+                 eta: float | None = None, u_max: Any = None, components: bool = True) -> None:
+        import osqp
+        import scipy.sparse as sp  # osqp depends on scipy
+
+        self.system = system
+        _, self.alpha, self.eta, _ = check_filter_args(system, "qp", alpha, eta, 0.1)
+        self.components = bool(components)
+        n_u = system.n_u
+        self.n_c = system.n_constraints if self.components else 1
+        if u_max is None:
+            self.u_max = None
+        else:
+            um = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n_u,)).copy()
+            if not np.all(np.isfinite(um)) or np.any(um <= 0):
+                raise InvalidParameterError(f"u_max must be finite and > 0, got {u_max!r}")
+            self.u_max = um
+        n_b = 0 if self.u_max is None else n_u
+        self._n_rows = self.n_c + n_b
+        a_dense = np.ones((self._n_rows, n_u))
+        if n_b:
+            a_dense[self.n_c:] = np.eye(n_u)
+        self._a_pattern = sp.csc_matrix(a_dense)
+        self._l = np.full(self._n_rows, -np.inf)
+        self._u = np.full(self._n_rows, np.inf)
+        if n_b:
+            self._l[self.n_c:] = -self.u_max
+            self._u[self.n_c:] = self.u_max
+        settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polish=True,
+                        warm_starting=True, max_iter=20000)
+        self._prob = osqp.OSQP()
+        self._prob.setup(sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern,
+                         self._l.copy(), self._u.copy(), **settings)
+        # least-violation problem in (u, s)
+        n_s = self.n_c
+        p2 = sp.block_diag([2e-6 * np.eye(n_u), 1e-9 * np.eye(n_s)], format="csc")
+        a2 = np.zeros((self._n_rows + n_s, n_u + n_s))
+        a2[: self.n_c, :n_u] = 1.0
+        a2[: self.n_c, n_u:] = np.eye(n_s)
+        if n_b:
+            a2[self.n_c:self._n_rows, :n_u] = np.eye(n_u)
+        a2[self._n_rows:, n_u:] = np.eye(n_s)
+        self._a2_pattern = sp.csc_matrix(a2)
+        self._mask2 = np.zeros_like(a2, dtype=bool)
+        self._mask2[: self.n_c, :n_u] = True
+        l2 = np.concatenate([self._l, np.zeros(n_s)])
+        u2 = np.concatenate([self._u, np.full(n_s, np.inf)])
+        self._prob2 = osqp.OSQP()
+        self._prob2.setup(p2, np.concatenate([np.zeros(n_u), np.ones(n_s)]), self._a2_pattern,
+                          l2, u2, **settings)
+        self._l2, self._u2 = l2, u2
+        self.n_solves = 0
+        self.n_infeasible = 0
+        self.n_failed = 0
+        self._solved = osqp.SolverStatus.OSQP_SOLVED if hasattr(osqp, "SolverStatus") else 1
+        if not hasattr(osqp, "SolverStatus"):  # pragma: no cover - osqp < 1.0
+            raise SolverError("OSQPFilter needs osqp >= 1.0")
+
+    def conditions(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(a (N,), B (N, n_u))`` of the enforced conditions at ``x``."""
+        x = np.asarray(x, dtype=np.float64).reshape(-1)
+        f0, g = self.system.reduced_affine(x)
+        if self.components:
+            h, grads = self.system.barrier_components(x)
+        else:
+            hh, gg = self.system.barrier(x)
+            h, grads = np.array([hh]), gg[None, :]
+        return grads @ f0 + self.alpha * h - self.eta, grads @ g
+
+    def _csc_values(self, pattern: Any, dense: np.ndarray) -> np.ndarray:
+        # values of a dense matrix in the (fixed) column-major order of the CSC pattern
+        rows = pattern.indices
+        cols = np.repeat(np.arange(pattern.shape[1]), np.diff(pattern.indptr))
+        return dense[rows, cols]
+
+    def __call__(self, x: Any, u_des: Any) -> FilterResult:
+        ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
+        n_u = self.system.n_u
+        if ud.shape != (n_u,):
+            raise InvalidParameterError(f"u_des must have shape ({n_u},), got {np.shape(u_des)}")
+        a, bmat = self.conditions(x)
+        self.n_solves += 1
+        if not (np.all(np.isfinite(a)) and np.all(np.isfinite(bmat))):
+            self.n_failed += 1
+            return FilterResult(ud.copy(), FilterStatus.FALLBACK, 0.0, float("nan"))
+        residual0 = float(np.min(a + bmat @ ud))
+        in_box = self.u_max is None or bool(np.all(np.abs(ud) <= self.u_max))
+        if residual0 >= 0.0 and in_box:
+            return FilterResult(ud.copy(), FilterStatus.SOLVED, 0.0, residual0)
+        dense = np.zeros((self._n_rows, n_u))
+        dense[: self.n_c] = bmat
+        if self.u_max is not None:
+            dense[self.n_c:] = np.eye(n_u)
+        l = self._l.copy()
+        l[: self.n_c] = -a
+        self._prob.update(q=-ud, l=l, u=self._u, Ax=self._csc_values(self._a_pattern, dense))
+        res = self._prob.solve()
+        if res.info.status_val == self._solved and res.x is not None and np.all(np.isfinite(res.x)):
+            u = np.asarray(res.x, dtype=np.float64)
+            return FilterResult(u, FilterStatus.INTERVENED, float(np.linalg.norm(u - ud)),
+                                float(np.min(a + bmat @ u)))
+        # infeasible (or not solved): least-violating input
+        dense2 = np.zeros(self._a2_pattern.shape)
+        dense2[: self.n_c, :n_u] = bmat
+        dense2[: self.n_c, n_u:] = np.eye(self.n_c)
+        if self.u_max is not None:
+            dense2[self.n_c:self._n_rows, :n_u] = np.eye(n_u)
+        dense2[self._n_rows:, n_u:] = np.eye(self.n_c)
+        l2 = self._l2.copy()
+        l2[: self.n_c] = -a
+        q2 = np.concatenate([-2e-6 * ud, np.ones(self.n_c)])
+        self._prob2.update(q=q2, l=l2, u=self._u2, Ax=self._csc_values(self._a2_pattern, dense2))
+        res2 = self._prob2.solve()
+        if res2.info.status_val == self._solved and np.all(np.isfinite(res2.x)):
+            u = np.asarray(res2.x[:n_u], dtype=np.float64)
+            self.n_infeasible += 1
+            return FilterResult(u, FilterStatus.INFEASIBLE, float(np.linalg.norm(u - ud)),
+                                float(np.min(a + bmat @ u)))
+        self.n_failed += 1
+        u = ud.copy() if self.u_max is None else np.clip(ud, -self.u_max, self.u_max)
+        return FilterResult(u, FilterStatus.FALLBACK, float(np.linalg.norm(u - ud)),
+                            float(np.min(a + bmat @ u)))
