@@ -34,6 +34,18 @@ def njit(func: F) -> F:
     return _numba.njit(cache=True, nogil=True)(func)  # type: ignore[return-value]
 
 
+def njit_inline(func: F) -> F:
+    """Like :func:`njit`, and inlined into its callers at the numba-IR level.
+
+    For tiny scalar helpers called in inner loops: a non-inlined call costs more than the helper
+    itself (e.g. the arm barrier takes 220 ns with a called ``soft_min_update``, 90 ns with it
+    inlined). Kept to small helpers, since inlining whole kernels multiplies compile time.
+    """
+    if _numba is None:
+        return func
+    return _numba.njit(cache=True, nogil=True, inline="always")(func)  # type: ignore[return-value]
+
+
 def njit_nocache(func: F) -> F:
     """Compile a closure built at run time (closures cannot be cached on disk)."""
     if _numba is None:

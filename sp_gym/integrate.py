@@ -199,9 +199,15 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
 
     stage_margin = jit(stage_margin)
 
-    def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg):
-        """One ETDRK4 sub-step of length ``h`` in place; the final ``z`` is *not* projected."""
+    def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
+                have_k1):
+        """One ETDRK4 sub-step of length ``h`` in place; the final ``z`` is *not* projected.
+
+        With ``have_k1`` the first stage reuses the feedback and full derivatives cached at
+        ``(x, z)`` in work rows 18-20 (first same as last).
+        """
         stiff = eps > 0.0
+        f1c, g1c, u1c = work[18, :n_x], work[19, :n_z], work[20, :n_u]
         kx1, kx2, kx3, kx4 = work[0, :n_x], work[1, :n_x], work[2, :n_x], work[3, :n_x]
         kz1, kz2, kz3, kz4 = work[4, :n_z], work[5, :n_z], work[6, :n_z], work[7, :n_z]
         xs, zs = work[8, :n_x], work[9, :n_z]
@@ -250,20 +256,30 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
             # -- the nonlinear remainder N at the stage ----------------------------------------
             kx = kx1 if s == 0 else (kx2 if s == 1 else (kx3 if s == 2 else kx4))
             kz = kz1 if s == 0 else (kz2 if s == 1 else (kz3 if s == 2 else kz4))
-            fb(xs, zs, a, p, fp, u, stats)
+            if s == 0 and have_k1:
+                for i in range(n_u):
+                    u[i] = u1c[i]
+                for i in range(n_x):
+                    kx[i] = f1c[i]
+                if stiff:
+                    for i in range(n_z):
+                        kz[i] = g1c[i]
+            else:
+                fb(xs, zs, a, p, fp, u, stats)
+                if stiff:
+                    slow(xs, zs, u, p, kx)
+                    fast(zs, xs, u, p, kz)
+                else:
+                    z_eq(xs, u, p, zs)
+                    slow(xs, zs, u, p, kx)
             if stiff:
-                slow(xs, zs, u, p, kx)
                 for i in range(n_x):
                     acc = 0.0
                     for j in range(n_z):
                         acc += bmat[i, j] * zs[j]
                     kx[i] -= acc
-                fast(zs, xs, u, p, kz)
                 for i in range(n_z):
                     kz[i] = (kz[i] - diag[i] * zs[i]) / eps
-            else:
-                z_eq(xs, u, p, zs)
-                slow(xs, zs, u, p, kx)
         # -- combine ---------------------------------------------------------------------------
         if stiff:
             for i in range(n_z):
@@ -281,31 +297,76 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
 
     substep = jit(substep)
 
-    def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat):
+    def cache_k1(x, z, a, eps, p, fp, stats, u, work):
+        """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (rows 18-20)."""
+        f1c, g1c, u1c, zs = work[18, :n_x], work[19, :n_z], work[20, :n_u], work[17, :n_z]
+        fb(x, z, a, p, fp, u, stats)
+        for i in range(n_u):
+            u1c[i] = u[i]
+        if eps > 0.0:
+            slow(x, z, u, p, f1c)
+            fast(z, x, u, p, g1c)
+        else:
+            z_eq(x, u, p, zs)
+            slow(x, zs, u, p, f1c)
+
+    cache_k1 = jit(cache_k1)
+
+    def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat, adapt):
         """Advance ``(x, z)`` in place over ``dt``; return ``(min_margin, argmin, finite)``.
 
-        ``work`` is a ``(18 + N_COEF, W)`` scratch array with ``W >= max(n_x, n_z)``, ``bmat`` an
-        ``(n_x, n_z)`` scratch; ``u`` ``(n_u,)`` receives the feedback at the final state;
-        ``cval`` ``(n_c,)`` is scratch. ``coef`` is the table of :func:`etd_coefficients` for
-        the sub-step ``dt / n_sub``.
+        ``work`` is a ``(22 + N_COEF, W)`` scratch array with ``W >= max(n_x, n_z, n_u)``,
+        ``bmat`` an ``(n_x, n_z)`` scratch; ``u`` ``(n_u,)`` receives the feedback at the final
+        state; ``cval`` ``(n_c,)`` is scratch. ``coef`` is the table of :func:`etd_coefficients`
+        for the sub-step ``dt / n_sub``.
+
+        ``adapt = [rtol, atol, h_last]``: with ``rtol > 0`` the sub-step is adapted (never longer
+        than ``dt / n_sub``) by the embedded third-order estimate of classical RK4,
+        :math:`\\tfrac h6\\|N_x(y_{n+1}) - N_x(Y_4)\\|` in the slow components (``N_x`` the
+        remainder with the sub-step's frozen ``B``), whose last evaluation is reused as the next
+        sub-step's first (first same as last). A state-feedback
+        law (e.g. a CBF filter, whose closed loop has eigenvalues down to about -1e4/s where two
+        constraints compete in the log-sum-exp) makes the closed loop stiff where the open loop
+        is not; this keeps it accurate there and costs little elsewhere. ``h_last`` carries the
+        step size to the next call.
 
         Where the dynamics change mode inside a sub-step (the kink of a projected flow,
         ``switch_function`` changing sign), the crossing time is located by the Illinois variant of
         regula falsi, the sub-step is split there and the projection applied at the kink.
         """
-        h = dt / n_sub
+        h_max = dt / n_sub
         stiff = eps > 0.0
+        rtol, atol = adapt[0], adapt[1]
+        adaptive = rtol > 0.0
         x0, z0 = work[14, :n_x], work[15, :n_z]
-        coef_t = work[18:18 + N_COEF, :n_z]
+        f1c, kx4 = work[18, :n_x], work[3, :n_x]
+        coef_t = work[22:22 + N_COEF, :n_z]
+        h_coef = -1.0  # the sub-step that coef_t currently holds
         best, arg = stage_margin(x, p, cval, math.inf, -1)
-        for _ in range(n_sub):
+        h = h_max
+        if adaptive and 0.0 < adapt[2] < h_max:
+            h = adapt[2]
+        h_min = dt * 1e-7
+        t = 0.0
+        have_k1 = False
+        fac = 1.0
+        while t < dt * (1.0 - 1e-12):
+            if h > dt - t:
+                h = dt - t
+            if h == h_max:
+                c = coef
+            else:
+                if h != h_coef:
+                    etd_coefficients(diag, eps, h, coef_t)
+                    h_coef = h
+                c = coef_t
             for i in range(n_x):
                 x0[i] = x[i]
             for i in range(n_z):
                 z0[i] = z[i]
             d0 = switch(z, x, z0, p)
-            b1, a1 = substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat,
-                             best, arg)
+            b1, a1 = substep(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
+                             best, arg, have_k1)
             d1 = switch(z, x, z0, p)
             if stiff and d0 > 0.0 and d1 < 0.0:
                 # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0.
@@ -320,7 +381,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
                         z[i] = z0[i]
                     etd_coefficients(diag, eps, theta * h, coef_t)
                     substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                            work, bmat, best, arg)
+                            work, bmat, best, arg, False)
                     f_t = switch(z, x, z0, p)
                     if abs(f_t) <= 1e-14 * (1.0 + abs(d0)) or hi - lo < 1e-13:
                         break
@@ -340,15 +401,47 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
                 for i in range(n_z):
                     z[i] = z0[i]
                 best, arg = substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                                    work, bmat, best, arg)
+                                    work, bmat, best, arg, False)
                 project(z, p)
                 etd_coefficients(diag, eps, (1.0 - theta) * h, coef_t)
                 best, arg = substep(x, z, a, eps, (1.0 - theta) * h, coef_t, diag, p, fp, stats,
-                                    u, cval, work, bmat, best, arg)
+                                    u, cval, work, bmat, best, arg, False)
+                h_coef = -1.0
+                if stiff:
+                    project(z, p)
+                have_k1 = False
             else:
+                if stiff:
+                    project(z, p)
+                if adaptive:
+                    cache_k1(x, z, a, eps, p, fp, stats, u, work)
+                    err = 0.0
+                    for i in range(n_x):
+                        # remainder N_x at y_{n+1} with the sub-step's frozen B, against k4
+                        r5 = f1c[i]
+                        if stiff:
+                            for j in range(n_z):
+                                r5 -= bmat[i, j] * z[j]
+                        sc = atol + rtol * max(abs(x[i]), abs(x0[i]))
+                        e = h / 6.0 * abs(r5 - kx4[i]) / sc
+                        if e > err:
+                            err = e
+                    if not math.isfinite(err):
+                        err = 1e10
+                    fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 * err ** -0.25))
+                    if err > 1.0 and h > h_min:
+                        for i in range(n_x):
+                            x[i] = x0[i]
+                        for i in range(n_z):
+                            z[i] = z0[i]
+                        h = max(h * fac, h_min)
+                        have_k1 = False
+                        continue
+                    have_k1 = True
                 best, arg = b1, a1
-            if stiff:
-                project(z, p)
+            t += h
+            if adaptive:
+                h = min(h * fac, h_max)
             best, arg = stage_margin(x, p, cval, best, arg)
             finite = True
             for i in range(n_x):
@@ -359,7 +452,14 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
                     finite = False
             if not finite:
                 return best, arg, False
-        fb(x, z, a, p, fp, u, stats)
+        if adaptive:
+            adapt[2] = h
+        if have_k1:
+            u1c = work[20, :n_u]
+            for i in range(n_u):
+                u[i] = u1c[i]
+        else:
+            fb(x, z, a, p, fp, u, stats)
         if not stiff:
             z_eq(x, u, p, z)
         finite = True
@@ -391,13 +491,15 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
         out = ctx[o_out:o_out + OUT_U + n_u]
         stats = out[OUT_STATS:OUT_STATS + N_STATS]
         u = out[OUT_U:OUT_U + n_u]
-        work = ctx[o_work:o_work + (18 + N_COEF) * w].reshape((18 + N_COEF, w))
+        work = ctx[o_work:o_work + (22 + N_COEF) * w].reshape((22 + N_COEF, w))
         bmat = ctx[o_bmat:o_bmat + n_x * n_z].reshape((n_x, n_z))
         cval = ctx[o_cval:o_cval + n_c]
         lyap = ctx[o_lyap:o_lyap + n_z * n_z].reshape((n_z, n_z))
         for i in range(N_STATS):
             stats[i] = 0.0
-        m, j, ok = step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat)
+        adapt = ctx[16:19]
+        m, j, ok = step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
+                        adapt)
         out[OUT_MARGIN] = m
         out[OUT_ARGMIN] = j
         out[OUT_FINITE] = 1.0 if ok else 0.0
@@ -436,7 +538,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
 # Output block of the context: positions.
 OUT_MARGIN, OUT_ARGMIN, OUT_FINITE, OUT_H, OUT_V, OUT_STATS = 0, 1, 2, 3, 4, 5
 OUT_U = OUT_STATS + N_STATS
-_HEADER = 16
+_HEADER = 20
 
 
 class Layout:
@@ -449,10 +551,10 @@ class Layout:
 
     def __init__(self, system: SlowFastSystem, n_feedback_params: int) -> None:
         n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
-        self.w = max(n_x, n_z)
+        self.w = max(n_x, n_z, n_u)
         sizes = [
             ("coef", N_COEF * n_z), ("diag", n_z), ("p", system.p.shape[0]),
-            ("fp", n_feedback_params), ("out", OUT_U + n_u), ("work", (18 + N_COEF) * self.w),
+            ("fp", n_feedback_params), ("out", OUT_U + n_u), ("work", (22 + N_COEF) * self.w),
             ("bmat", n_x * n_z), ("cval", system.n_constraints), ("lyap", n_z * n_z),
         ]
         off = _HEADER
@@ -465,10 +567,11 @@ class Layout:
         self.size = off
 
     def new(self, system: SlowFastSystem, eps: float, dt: float, n_sub: int,
-            feedback_params: np.ndarray) -> np.ndarray:
+            feedback_params: np.ndarray, rtol: float = 0.0, atol: float = 0.0) -> np.ndarray:
         ctx = np.zeros(self.size)
         o = self.offsets
         ctx[0], ctx[1], ctx[2] = eps, dt, n_sub
+        ctx[16], ctx[17], ctx[18] = rtol, atol, 0.0
         ctx[3:16] = [o["coef"], o["diag"], o["p"], self.n_p, o["fp"], self.n_fp, o["out"],
                      o["work"], o["bmat"], o["cval"], o["lyap"], system.n_constraints, self.w]
         diag = np.ascontiguousarray(system.fast_diag, dtype=np.float64)
@@ -482,10 +585,9 @@ class Layout:
         return ctx
 
 
-def work_shape(system: SlowFastSystem) -> tuple[int, int]:
-    """Shape of the scratch array a stepper needs for ``system``."""
-    return (18 + N_COEF, max(system.n_x, system.n_z))
-
+#: Default tolerances of the adaptive sub-stepping under a state-feedback law.
+DEFAULT_RTOL = 1e-6
+DEFAULT_ATOL = 1e-8
 
 _STEPPERS: dict[tuple[type, Any], tuple[Callable[..., Any], Any]] = {}
 
@@ -510,13 +612,20 @@ class Integrator:
         system: the slow-fast system.
         eps: timescale parameter (``0``: reduced model).
         dt: control period (s).
-        substeps: minimal number of ETDRK4 sub-steps per control period.
+        substeps: minimal number of ETDRK4 sub-steps per control period (the longest sub-step is
+            ``dt / substeps``; more are taken where ``explicit_rate / eps`` requires).
         feedback: the stage feedback law (default :data:`HOLD`).
+        rtol, atol: tolerances of the adaptive sub-stepping used under a state-feedback law
+            (see ``step``); ``rtol=0`` fixes the sub-steps. Under :data:`HOLD` the open loop needs
+            no adaptation and the sub-steps are fixed.
     """
 
     def __init__(self, system: SlowFastSystem, eps: float, dt: float, substeps: int,
-                 feedback: Feedback = HOLD) -> None:
+                 feedback: Feedback = HOLD, rtol: float = DEFAULT_RTOL,
+                 atol: float = DEFAULT_ATOL) -> None:
         self.system = system
+        self.rtol = float(rtol)
+        self.atol = float(atol)
         self.eps = float(eps)
         self.dt = float(dt)
         self.min_substeps = int(substeps)
@@ -531,7 +640,9 @@ class Integrator:
         self.feedback = feedback
         self._step, _ = get_stepper(self.system, feedback)
         self.layout = Layout(self.system, feedback.params.shape[0])
-        self.ctx = self.layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params)
+        rtol = 0.0 if feedback is HOLD else self.rtol
+        self.ctx = self.layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params,
+                                   rtol, self.atol)
         o = self.layout.offsets["out"]
         self.out = self.ctx[o:o + OUT_U + self.system.n_u]
         self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]

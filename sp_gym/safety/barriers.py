@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from sp_gym._jit import njit
+from sp_gym._jit import njit, njit_inline
 
 
 @njit
@@ -107,7 +107,12 @@ def hocbf_lift(
         h_out[j] = acc
 
 
-@njit
+#: Exponent beyond which a log-sum-exp term is dropped: e^-40 < 5e-18 relative to the minimum's
+#: weight (which is 1), i.e. below float64 resolution, so dropping it changes nothing.
+SOFT_MIN_CUTOFF = 40.0
+
+
+@njit_inline
 def soft_min_update(m: float, s: float, v: float, rho: float) -> tuple[float, float, float, float]:
     r"""One step of a streaming (allocation-free) :func:`soft_min`.
 
@@ -118,7 +123,11 @@ def soft_min_update(m: float, s: float, v: float, rho: float) -> tuple[float, fl
     ``G / s``. Every exponent is ``<= 0``, so nothing overflows.
     """
     if v < m:
-        a = math.exp(-rho * (m - v)) if m != math.inf else 0.0
+        d = rho * (m - v)
+        a = math.exp(-d) if d < SOFT_MIN_CUTOFF else 0.0
         return v, s * a + 1.0, a, 1.0
-    b = math.exp(-rho * (v - m))
+    d = rho * (v - m)
+    if d >= SOFT_MIN_CUTOFF:  # weight < 1e-17 of the minimum's: below float64 resolution
+        return m, s, 1.0, 0.0
+    b = math.exp(-d)
     return m, s + b, 1.0, b

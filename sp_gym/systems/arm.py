@@ -41,7 +41,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sp_gym._jit import njit
+from sp_gym._jit import njit, njit_inline
 from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.barriers import hocbf_lift, soft_min_update
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
@@ -113,7 +113,7 @@ class ArmParams:
         return np.concatenate([np.asarray(head, float), c])
 
 
-@njit
+@njit_inline
 def mass_matrix(q2, p):
     """Entries ``(M11, M12, M22)`` of :math:`M(q)` (depends on :math:`q_2` only)."""
     m, l, lc, J = p[_M], p[_L], p[_LC], p[_J]
@@ -124,7 +124,7 @@ def mass_matrix(q2, p):
     return m11, m12, m22
 
 
-@njit
+@njit_inline
 def gravity(q1, q2, p):
     """:math:`G(q)`, the gradient of the potential energy."""
     m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
@@ -132,7 +132,7 @@ def gravity(q1, q2, p):
     return m * g * ((lc + l) * math.sin(q1) + lc * s12), m * g * lc * s12
 
 
-@njit
+@njit_inline
 def _accel(x, tau1, tau2, p, out):
     """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included)."""
     q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
@@ -185,7 +185,7 @@ def reduced_affine(x, p, f0, G):  # noqa: N803
     G[3, 1] = k * m11
 
 
-@njit
+@njit_inline
 def end_effector(q1, q2, p):
     """:math:`p(q)` in metres."""
     l = p[_L]  # noqa: E741
@@ -368,6 +368,19 @@ def pd_voltage(x, q_target, kp, kd, p, out):
     s = p[_R] / p[_KI]
     out[0] = s * (kp * (q_target[0] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2]
     out[1] = s * (kp * (q_target[1] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3]
+
+
+@njit
+def pd_nominal(x, a, p, nom, out):
+    """Filter nominal: the paper's PD voltage plus the action as a residual voltage.
+
+    ``nom = (Kp, Kd, q_target_1, q_target_2)``; ``u_des = pd_voltage(x) + a``.
+    """
+    g1, g2 = gravity(x[0], x[1], p)
+    s = p[_R] / p[_KI]
+    kp, kd = nom[0], nom[1]
+    out[0] = s * (kp * (nom[2] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2] + a[0]
+    out[1] = s * (kp * (nom[3] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3] + a[1]
 
 
 @njit

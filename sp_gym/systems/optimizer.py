@@ -29,7 +29,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from sp_gym._jit import njit
+from sp_gym._jit import njit, njit_inline
 from sp_gym.errors import InvalidParameterError
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
 
@@ -66,7 +66,7 @@ class PlantParams:
         return np.array([self.gamma, self.eta, self.rho, self.x_lo, self.x_hi], dtype=np.float64)
 
 
-@njit
+@njit_inline
 def barrier_scalar(x, p):
     """``(h, h')`` of the log-sum-exp barrier, computed stably."""
     rho = p[_RHO]
@@ -209,6 +209,10 @@ class PlantOptimizerSystem(SlowFastSystem):
         :math:`\\lambda` decouples), so Assumption 4 holds only on compact subsets away from it.
         """
         return np.array([[0.5, -0.5], [-0.5, 1.5]])
+
+    def boundary_layer_jacobian(self, hp: float = 1.0) -> np.ndarray:
+        """:math:`\\partial g/\\partial z` in the active mode, :math:`[[-2, h'], [-h', 0]]`."""
+        return np.array([[-2.0, hp], [-hp, 0.0]])
 
     @property
     def fast_diag(self) -> np.ndarray:

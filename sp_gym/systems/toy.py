@@ -12,6 +12,7 @@ with :math:`z^{eq}(x, u) = u + x`, reduced model :math:`\dot x = u`, safe set
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import ClassVar
 
 import numpy as np
@@ -91,9 +92,10 @@ def project_fast(z, p):  # noqa: ARG001
 
 
 @njit
-def nominal_policy(x):
-    """The paper's nominal :math:`\\pi_{des}(x) = 2\\sin x`."""
-    return 2.0 * np.sin(x)
+def sine_nominal(x, a, p, nom, out):  # noqa: ARG001
+    """Filter nominal: the paper's :math:`\\pi_{des}(x) = k\\sin x` (``nom = (k,)``, k = 2) plus the
+    action as a residual."""
+    out[0] = nom[0] * math.sin(x[0]) + a[0]
 
 
 class ToySystem(SlowFastSystem):

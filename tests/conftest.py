@@ -1,0 +1,124 @@
+"""Shared fixtures of the sp_gym test suite.
+
+* headless rendering (SDL dummy drivers, set before pygame can be imported);
+* the independent reference models (``tests/reference_models.py``) as the fixture ``rm``;
+* the accuracy cases (system, initial state, piecewise-constant input sequence) and a
+  session-wide cache of their reference solutions, so that the slow Radau / event-based
+  reference runs once per case even when several test files compare against it.
+"""
+
+from __future__ import annotations
+
+import os
+
+# Must happen before anything imports pygame (check_env renders every render mode).
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+from dataclasses import dataclass  # noqa: E402
+from types import ModuleType  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+try:
+    from tests import reference_models as _rm
+except ImportError:  # pragma: no cover - depends on how pytest puts tests/ on sys.path
+    import reference_models as _rm
+
+from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem  # noqa: E402
+
+#: Control period of every env (its default) and the accuracy horizon (s).
+DT = 0.01
+HORIZON = 1.0
+#: The input is piecewise constant on pieces of HOLD control periods (50 ms): the env still steps
+#: at its default dt = 0.01 with the env's default sub-steps, while the reference integrates 20
+#: pieces instead of 100 (its cost is dominated by the per-piece stiff transient).
+HOLD = 5
+N_PIECES = round(HORIZON / (HOLD * DT))
+
+
+@dataclass(frozen=True)
+class AccuracyCase:
+    """One accuracy scenario: a system, its env, a start state and a fixed input sequence."""
+
+    name: str  # reference_models name: "arm", "toy", "plant"
+    env_id: str
+    substeps: int  # the env's default
+    y0: tuple[float, ...]
+    low: float
+    high: float
+    seed: int
+
+    def system(self) -> Any:
+        return {"arm": ArmSystem, "toy": ToySystem, "plant": PlantOptimizerSystem}[self.name]()
+
+    def pieces(self, seed: int | None = None, n: int = N_PIECES) -> np.ndarray:
+        """The ``(n, n_u)`` input pieces, uniform in ``[low, high]`` (fixed seed)."""
+        rng = np.random.default_rng(self.seed if seed is None else seed)
+        n_u = {"arm": 2, "toy": 1, "plant": 1}[self.name]
+        return rng.uniform(self.low, self.high, size=(n, n_u))
+
+    def actions(self, seed: int | None = None, hold: int = HOLD) -> np.ndarray:
+        """The per-control-step actions (each piece repeated ``hold`` times)."""
+        n = round(HORIZON / (hold * DT))
+        return np.repeat(self.pieces(seed, n), hold, axis=0)
+
+
+CASES: dict[str, AccuracyCase] = {
+    # voltages in [-20, 20] V from rest slightly off the joint limit
+    "arm": AccuracyCase("arm", "sp_gym/ArmMotor-v0", 4, (0.3, 0.1, 0.0, 0.0, 0.0, 0.0),
+                        -20.0, 20.0, 0),
+    "toy": AccuracyCase("toy", "sp_gym/Toy-v0", 2, (0.2, 0.1), -1.0, 1.0, 0),
+    # pi_des in [-6, 2] from x = 0.3 (near the lower bound): the CBF constraint, and so the
+    # multiplier, switches between active and inactive many times
+    "plant": AccuracyCase("plant", "sp_gym/PlantOptimizer-v0", 2, (0.3, 0.0, 0.0),
+                          -6.0, 2.0, 0),
+}
+
+_REFERENCE_CACHE: dict[tuple[Any, ...], tuple[np.ndarray, list[Any]]] = {}
+
+
+def reference_solution(case: AccuracyCase, eps: float, seed: int | None = None,
+                       hold: int = HOLD) -> tuple[np.ndarray, list[Any]]:
+    """``(states at the piece boundaries, plant mode switches)`` of the reference (cached)."""
+    key = (case.name, float(eps), seed, hold)
+    if key not in _REFERENCE_CACHE:
+        n = round(HORIZON / (hold * DT))
+        pieces = case.pieces(seed, n)
+        if case.name == "plant":
+            out, switches = _rm.rollout("plant", np.array(case.y0), pieces, hold * DT, eps,
+                                        return_switches=True)
+        else:
+            out, switches = _rm.rollout(case.name, np.array(case.y0), pieces, hold * DT, eps), []
+        _REFERENCE_CACHE[key] = (out, switches)
+    return _REFERENCE_CACHE[key]
+
+
+@pytest.fixture(scope="session")
+def rm() -> ModuleType:
+    """The independent scipy reference models."""
+    return _rm
+
+
+@pytest.fixture(scope="session")
+def cases() -> dict[str, AccuracyCase]:
+    return CASES
+
+
+@pytest.fixture(scope="session")
+def reference() -> Any:
+    """``reference(case, eps, seed=None, hold=HOLD) -> (states, switches)``, cached per session."""
+    return reference_solution
+
+
+def rel_error(y: np.ndarray, ref: np.ndarray) -> float:
+    """Relative error in the Euclidean norm of the full state."""
+    return float(np.linalg.norm(np.asarray(y) - np.asarray(ref)) / np.linalg.norm(ref))
+
+
+@pytest.fixture(scope="session")
+def relerr() -> Any:
+    return rel_error
