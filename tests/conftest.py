@@ -16,19 +16,19 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-from dataclasses import dataclass  # noqa: E402
-from types import ModuleType  # noqa: E402
-from typing import Any  # noqa: E402
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
 
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import numpy as np
+import pytest
 
 try:
     from tests import reference_models as _rm
 except ImportError:  # pragma: no cover - depends on how pytest puts tests/ on sys.path
     import reference_models as _rm
 
-from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem  # noqa: E402
+from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem
 
 #: Control period of every env (its default) and the accuracy horizon (s).
 DT = 0.01

@@ -366,7 +366,7 @@ def test_slow_jac_z_matches_finite_differences(system):
         x, z, u = _random_x(system, rng), _random_z(system, rng), _random_u(system, rng)
         b = np.empty((system.n_x, system.n_z))
         system.kernels.slow_jac_z(x, system.p, b)
-        fd = _fd_jac(lambda zz: system.slow(x, zz, u), z)
+        fd = _fd_jac(lambda zz, x=x, u=u: system.slow(x, zz, u), z)
         np.testing.assert_allclose(b, fd, rtol=1e-7, atol=1e-8)
         # f is affine in z: f(x, z, u) - B z does not depend on z
         z2 = _random_z(system, rng)

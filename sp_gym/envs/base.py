@@ -17,7 +17,6 @@ from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgu
 from sp_gym.integrate import (
     HOLD,
     OUT_ARGMIN,
-    OUT_FINITE,
     OUT_H,
     OUT_MARGIN,
     OUT_V,

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from sp_gym._jit import is_compiled, njit, njit_nocache
+from sp_gym._jit import njit_inline
 from sp_gym.errors import InvalidParameterError, SolverError
 from sp_gym.integrate import (
     STAT_EVALS,
@@ -94,7 +94,7 @@ class FilterResult:
         return self.status != FilterStatus.SOLVED
 
 
-@njit
+@njit_inline
 def filter_multiplier(psi, bb, method, sigma):
     """The multiplier :math:`\\lambda` of ``u = u_des + lambda b`` (see the module table).
 
@@ -116,7 +116,7 @@ def filter_multiplier(psi, bb, method, sigma):
     return sigma * sp
 
 
-@njit
+@njit_inline
 def apply_filter(a, b, u_des, method, sigma, u_out):
     """Filter one affine condition ``a + b.u >= 0``; returns ``(status, correction)``.
 
@@ -145,7 +145,7 @@ def apply_filter(a, b, u_des, method, sigma, u_out):
     return (1 if corr > 1e-9 * (1.0 + math.sqrt(bb)) else 0), corr
 
 
-@njit
+@njit_inline
 def action_nominal(x, a, p, nom, out):  # noqa: ARG001
     """The default nominal: the action itself, ``u_des = a``."""
     for i in range(out.shape[0]):
@@ -158,44 +158,16 @@ _FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_HEAD = 0, 1, 2, 3, 4, 5
 
 def _build_filter_kernel(system_type: type[SlowFastSystem], barrier: Callable[..., Any],
                          nominal: Callable[..., Any]) -> Callable[..., None]:
-    reduced_affine = system_type.kernels.reduced_affine
-    n_x, n_u = system_type.n_x, system_type.n_u
-    compiled = is_compiled(barrier) and is_compiled(nominal)
+    """Instantiate the stage-feedback template for one system, barrier and nominal."""
+    from sp_gym import _codegen
 
-    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
-        """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
-        alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
-        n_nom = int(fp[_FP_NNOM])
-        nom = fp[_FP_HEAD:_FP_HEAD + n_nom]
-        o = _FP_HEAD + n_nom
-        f0 = fp[o:o + n_x]
-        o += n_x
-        gmat = fp[o:o + n_x * n_u].reshape((n_x, n_u))
-        o += n_x * n_u
-        grad = fp[o:o + n_x]
-        o += n_x
-        ud = fp[o:o + n_u]
-        o += n_u
-        b = fp[o:o + n_u]
-        nominal(x, a, p, nom, ud)
-        reduced_affine(x, p, f0, gmat)
-        h = barrier(x, p, grad)
-        av = alpha * h - eta
-        for i in range(n_x):
-            av += grad[i] * f0[i]
-        for j in range(n_u):
-            acc = 0.0
-            for i in range(n_x):
-                acc += gmat[i, j] * grad[i]
-            b[j] = acc
-        status, corr = apply_filter(av, b, ud, method, sigma, u_out)
-        stats[0] += 1.0  # STAT_EVALS
-        if status >= 1:
-            stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
-        if corr > stats[4]:
-            stats[4] = corr  # STAT_MAX_CORRECTION
-
-    return njit_nocache(kernel) if compiled else kernel
+    bindings = {"reduced_affine": system_type.kernels.reduced_affine, "barrier": barrier,
+                "nominal": nominal}
+    constants = {"n_x": system_type.n_x, "n_u": system_type.n_u}
+    shared = {name: f"sp_gym.safety.filters:{name}" for name in (
+        "apply_filter", "_FP_ALPHA", "_FP_ETA", "_FP_SIGMA", "_FP_METHOD", "_FP_NNOM", "_FP_HEAD")}
+    mod = _codegen.instantiate("sp_gym.safety._filter_template", bindings, constants, shared)
+    return mod.kernel
 
 
 _KERNELS: dict[tuple[Any, ...], Callable[..., None]] = {}

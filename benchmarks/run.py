@@ -1,0 +1,200 @@
+"""sp_gym speed benchmarks: ratios against baselines measured in the same process.
+
+Run from a checkout: ``python benchmarks/run.py`` (``--quick`` for a short run). Prints a table
+and writes ``benchmarks/results.md``. Absolute times on shared machines drift; the ratios are
+what to compare. Every timing is the median of several interleaved repeats, and every compiled
+path is warmed up first (numba compilation is not timed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import sp_gym  # noqa: F401
+from sp_gym.integrate import Integrator
+from sp_gym.safety.filters import CBFFilter, OSQPFilter, apply_filter, filter_feedback
+from sp_gym.systems import ArmSystem
+from sp_gym.systems.arm import pd_voltage
+from sp_gym.wrappers import CBFSafetyFilter
+
+RNG = np.random.default_rng(0)
+
+
+def time_loop(fn: Callable[[int], None], n: int, repeats: int) -> float:
+    """Median seconds per iteration of ``fn(i)`` over ``repeats`` runs of ``n`` iterations."""
+    out = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        out.append((time.perf_counter() - t) / n)
+    return statistics.median(out)
+
+
+def env_stepper(env: gym.Env, actions: np.ndarray) -> Callable[[int], None]:
+    env.reset(seed=0)
+    m = len(actions)
+
+    def fn(i: int) -> None:
+        _, _, term, trunc, _ = env.step(actions[i % m])
+        if term or trunc:
+            env.reset()
+
+    return fn
+
+
+def pd_actions_stepper(env: gym.Env) -> Callable[[int], None]:
+    """The paper's PD nominal (computed from the state each step) as the agent's action."""
+    base = env.unwrapped
+    env.reset(seed=0, options={"state": np.zeros(6)})
+    target = np.array([math.pi, 0.0])
+    out = np.empty(2)
+    p = base.system.p
+
+    def fn(i: int) -> None:
+        pd_voltage(base._integrator.x, target, 10.0, 4.0, p, out)
+        _, _, term, trunc, _ = env.step(out)
+        if term or trunc or i % 1000 == 999:
+            env.reset(seed=0, options={"state": np.zeros(6)})
+
+    return fn
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="fewer iterations")
+    parser.add_argument("--out", default=str(Path(__file__).with_name("results.md")))
+    args = parser.parse_args()
+    n, reps = (1000, 3) if args.quick else (4000, 5)
+    rows: list[tuple[str, str, str]] = []
+
+    def add(name: str, value: str, note: str = "") -> None:
+        rows.append((name, value, note))
+        print(f"{name:<58} {value:>14}  {note}")
+
+    # -- single env steps vs Pendulum-v1 -----------------------------------------------------
+    pend = gym.make("Pendulum-v1")
+    pend_fn = env_stepper(pend, RNG.uniform(-2, 2, (n, 1)).astype(np.float32))
+    envs = {
+        "sp_gym/ArmMotor-v0 (eps=1e-3)": gym.make("sp_gym/ArmMotor-v0", eps=1e-3),
+        "sp_gym/Toy-v0 (eps=0.1)": gym.make("sp_gym/Toy-v0", eps=0.1),
+        "sp_gym/PlantOptimizer-v0 (eps=0.05)": gym.make("sp_gym/PlantOptimizer-v0", eps=0.05),
+    }
+    fns = {}
+    for name, env in envs.items():
+        acts = RNG.uniform(env.action_space.low, env.action_space.high,
+                           (n, env.action_space.shape[0])).astype(np.float32)
+        fns[name] = env_stepper(env, acts)
+        time_loop(fns[name], 50, 1)  # warm-up (compilation)
+    time_loop(pend_fn, 50, 1)
+    print("== single step vs gymnasium Pendulum-v1 (gym.make defaults, pre-sampled actions)")
+    t_pend = time_loop(pend_fn, n, reps)
+    add("Pendulum-v1 step", f"{t_pend * 1e6:.2f} us", "baseline")
+    for name, fn in fns.items():
+        t = time_loop(fn, n, reps)
+        t_pend = time_loop(pend_fn, n, reps)
+        add(f"{name} step / Pendulum-v1 step", f"{t / t_pend:.3f}", f"{t * 1e6:.2f} us")
+
+    # -- filtered vs unfiltered ----------------------------------------------------------------
+    print("== ArmMotor-v0 with CBFSafetyFilter vs unfiltered (eps=1e-3, rate='stage')")
+    arm_acts = RNG.uniform(-60, 60, (n, 2)).astype(np.float32)
+    raw = gym.make("sp_gym/ArmMotor-v0", eps=1e-3)
+    raw_fn = env_stepper(raw, arm_acts)
+    raw_pd = pd_actions_stepper(gym.make("sp_gym/ArmMotor-v0", eps=1e-3))
+    time_loop(raw_pd, 50, 1)
+    for method in ("qp", "half_sontag", "softplus"):
+        filt = CBFSafetyFilter(gym.make("sp_gym/ArmMotor-v0", eps=1e-3), method=method)
+        f_rand = env_stepper(filt, arm_acts)
+        f_pd = pd_actions_stepper(CBFSafetyFilter(gym.make("sp_gym/ArmMotor-v0", eps=1e-3),
+                                                  method=method))
+        time_loop(f_rand, 50, 1)
+        time_loop(f_pd, 50, 1)
+        t_f = time_loop(f_rand, n, reps)
+        t_r = time_loop(raw_fn, n, reps)
+        add(f"filtered/unfiltered, {method}, random actions U[-60,60]", f"{t_f / t_r:.2f}",
+            f"{t_f * 1e6:.1f} vs {t_r * 1e6:.1f} us")
+        t_f = time_loop(f_pd, n, reps)
+        t_r = time_loop(raw_pd, n, reps)
+        add(f"filtered/unfiltered, {method}, paper's PD nominal", f"{t_f / t_r:.2f}",
+            f"{t_f * 1e6:.1f} vs {t_r * 1e6:.1f} us")
+    # the same stepper with fixed sub-steps (no adaptation): isolates the filter's own cost
+    arm = ArmSystem()
+    fb = filter_feedback(arm, "qp")
+    it_f = Integrator(arm, 1e-3, 0.01, 4, fb, rtol=0.0)
+    it_h = Integrator(arm, 1e-3, 0.01, 4)
+    for it in (it_f, it_h):
+        it.step(arm_acts[0])
+
+    def step_it(it: Integrator) -> Callable[[int], None]:
+        def fn(i: int) -> None:
+            if i % 1000 == 0:
+                it.y[:] = 0.0
+            it.step(arm_acts[i % n])
+        return fn
+
+    t_f = time_loop(step_it(it_f), n, reps)
+    t_h = time_loop(step_it(it_h), n, reps)
+    add("integrator only, qp at every stage / hold, fixed 4 sub-steps", f"{t_f / t_h:.2f}",
+        f"{t_f * 1e6:.2f} vs {t_h * 1e6:.2f} us")
+
+    # -- per-call filter cost --------------------------------------------------------------------
+    print("== per-call cost of each filter (arm, random states and nominals)")
+    xs = np.column_stack([RNG.uniform(0.2, 2.8, n), RNG.uniform(-1, 1, n),
+                          RNG.normal(0, 1, n), RNG.normal(0, 1, n)])
+    uds = RNG.uniform(-60, 60, (n, 2))
+    a_s = np.empty(n)
+    b_s = np.empty((n, 2))
+    for i in range(n):
+        f0, g = arm.reduced_affine(xs[i])
+        h, grad = arm.barrier(xs[i])
+        a_s[i] = grad @ f0 + 10 * h - 0.1
+        b_s[i] = g.T @ grad
+    out = np.empty(2)
+    for code, method in enumerate(("qp", "half_sontag", "softplus")):
+        apply_filter(a_s[0], b_s[0], uds[0], code, 0.1, out)
+        t = time_loop(lambda i, c=code: apply_filter(a_s[i], b_s[i], uds[i], c, 0.1, out), n, reps)
+        add(f"{method}: compiled formula, called from Python", f"{t * 1e6:.2f} us", "given a, b")
+        flt = CBFFilter(arm, method)
+        t = time_loop(lambda i, f=flt: f(xs[i], uds[i]), n // 4, reps)
+        add(f"{method}: CBFFilter(x, u_des) incl. model + barrier", f"{t * 1e6:.2f} us", "Python API")
+    for label, kw in (("no bounds", {}), ("|u| <= 60 V", {"u_max": 60.0})):
+        for comp in (False, True):
+            flt = OSQPFilter(arm, components=comp, **kw)
+            t = time_loop(lambda i, f=flt: f(xs[i], uds[i]), n // 8, reps)
+            rows_txt = "9 HOCBF rows" if comp else "1 aggregated row"
+            add(f"osqp: {rows_txt}, {label}", f"{t * 1e6:.1f} us", "incl. model + barrier")
+
+    # -- cost of a control step as eps shrinks ---------------------------------------------------
+    print("== ArmMotor-v0 step cost vs eps (integrator only, hold, random actions)")
+    base_t = None
+    for eps in (1e-1, 1e-2, 1e-3, 1e-4):
+        it = Integrator(arm, eps, 0.01, 4)
+        it.step(arm_acts[0])
+        t = time_loop(step_it(it), n, reps)
+        base_t = base_t or t
+        add(f"eps={eps:g}: step cost / eps=0.1 step cost", f"{t / base_t:.2f}",
+            f"{t * 1e6:.2f} us, {it.n_sub} sub-steps")
+
+    lines = [
+        "# sp_gym benchmark results", "",
+        f"`python benchmarks/run.py{' --quick' if args.quick else ''}` on {platform.processor() or platform.machine()}, "
+        f"Python {platform.python_version()}, numpy {np.__version__}. Ratios are against baselines "
+        "measured in the same process.", "",
+        "| measurement | value | note |", "|---|---|---|",
+    ]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

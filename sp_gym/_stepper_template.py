@@ -1,0 +1,350 @@
+"""Template of the compiled stepper (instantiated by :func:`sp_gym._codegen.instantiate`).
+
+Not imported directly. Each (system, feedback law) pair gets its own instance in which the free
+names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
+values), ``project``, ``jac_z``, ``switch``, ``barrier``, the feedback kernel ``fb``, the
+dimensions ``n_x``, ``n_z``, ``n_u``, the decorator ``jit`` and, from :mod:`sp_gym.integrate`,
+``etd_coefficients``, ``N_COEF``, ``N_STATS`` and the ``OUT_*`` offsets. A cacheable instance is
+a generated module file, so numba's on-disk cache works for it (closures are never cached).
+"""
+# ruff: noqa: F821
+# --- template body ---
+@jit
+def stage_margin(xs, p, cval, best, arg):
+    cvals(xs, p, cval)
+    for j in range(cval.shape[0]):
+        if cval[j] < best:
+            best = cval[j]
+            arg = j
+    return best, arg
+
+
+@jit
+def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
+            have_k1):
+    """One ETDRK4 sub-step of length ``h`` in place; the final ``z`` is *not* projected.
+
+    With ``have_k1`` the first stage reuses the feedback and full derivatives cached at
+    ``(x, z)`` in work rows 18-20 (first same as last).
+    """
+    stiff = eps > 0.0
+    f1c, g1c, u1c = work[18, :n_x], work[19, :n_z], work[20, :n_u]
+    kx1, kx2, kx3, kx4 = work[0, :n_x], work[1, :n_x], work[2, :n_x], work[3, :n_x]
+    kz1, kz2, kz3, kz4 = work[4, :n_z], work[5, :n_z], work[6, :n_z], work[7, :n_z]
+    xs, zs = work[8, :n_x], work[9, :n_z]
+    xa, za = work[10, :n_x], work[11, :n_z]
+    wz = work[12, :n_z]
+    if stiff:
+        jac_z(x, p, bmat)  # B frozen over the sub-step
+    for s in range(4):
+        # -- the stage state (xs, zs); wz collects the z-vector coupled through B ----------
+        if s == 0:
+            for i in range(n_x):
+                xs[i] = x[i]
+            for i in range(n_z):
+                zs[i] = z[i]
+        elif s == 1 or s == 2:
+            kxp = kx1 if s == 1 else kx2
+            kzp = kz1 if s == 1 else kz2
+            if s == 2:
+                for i in range(n_x):
+                    xa[i] = xs[i]
+                for i in range(n_z):
+                    za[i] = zs[i]
+            for i in range(n_x):
+                xs[i] = x[i] + 0.5 * h * kxp[i]
+            if stiff:
+                for i in range(n_z):
+                    zs[i] = coef[2, i] * z[i] + coef[4, i] * kzp[i]
+                    wz[i] = coef[3, i] * z[i] + coef[5, i] * kzp[i]
+        else:
+            for i in range(n_x):
+                xs[i] = xa[i] + 0.5 * h * (2.0 * kx3[i] - kx1[i])
+            if stiff:
+                for i in range(n_z):
+                    d = 2.0 * kz3[i] - kz1[i]
+                    zs[i] = coef[2, i] * za[i] + coef[4, i] * d
+                    wz[i] = coef[3, i] * za[i] + coef[5, i] * d
+        if stiff and s > 0:
+            for i in range(n_x):
+                acc = 0.0
+                for j in range(n_z):
+                    acc += bmat[i, j] * wz[j]
+                xs[i] += acc
+            project(zs, p)
+        if s > 0:
+            best, arg = stage_margin(xs, p, cval, best, arg)
+        # -- the nonlinear remainder N at the stage ----------------------------------------
+        kx = kx1 if s == 0 else (kx2 if s == 1 else (kx3 if s == 2 else kx4))
+        kz = kz1 if s == 0 else (kz2 if s == 1 else (kz3 if s == 2 else kz4))
+        if s == 0 and have_k1:
+            for i in range(n_u):
+                u[i] = u1c[i]
+            for i in range(n_x):
+                kx[i] = f1c[i]
+            if stiff:
+                for i in range(n_z):
+                    kz[i] = g1c[i]
+        else:
+            fb(xs, zs, a, p, fp, u, stats)
+            if stiff:
+                slow(xs, zs, u, p, kx)
+                fast(zs, xs, u, p, kz)
+            else:
+                z_eq(xs, u, p, zs)
+                slow(xs, zs, u, p, kx)
+        if stiff:
+            for i in range(n_x):
+                acc = 0.0
+                for j in range(n_z):
+                    acc += bmat[i, j] * zs[j]
+                kx[i] -= acc
+            for i in range(n_z):
+                kz[i] = (kz[i] - diag[i] * zs[i]) / eps
+    # -- combine ---------------------------------------------------------------------------
+    if stiff:
+        for i in range(n_z):
+            wz[i] = (coef[1, i] * z[i] + coef[7, i] * kz1[i]
+                     + coef[9, i] * (kz2[i] + kz3[i]) + coef[11, i] * kz4[i])
+            z[i] = (coef[0, i] * z[i] + coef[6, i] * kz1[i]
+                    + coef[8, i] * (kz2[i] + kz3[i]) + coef[10, i] * kz4[i])
+    for i in range(n_x):
+        acc = 0.0
+        if stiff:
+            for j in range(n_z):
+                acc += bmat[i, j] * wz[j]
+        x[i] += acc + h / 6.0 * (kx1[i] + 2.0 * (kx2[i] + kx3[i]) + kx4[i])
+    return best, arg
+
+
+@jit
+def cache_k1(x, z, a, eps, p, fp, stats, u, work):
+    """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (rows 18-20)."""
+    f1c, g1c, u1c, zs = work[18, :n_x], work[19, :n_z], work[20, :n_u], work[17, :n_z]
+    fb(x, z, a, p, fp, u, stats)
+    for i in range(n_u):
+        u1c[i] = u[i]
+    if eps > 0.0:
+        slow(x, z, u, p, f1c)
+        fast(z, x, u, p, g1c)
+    else:
+        z_eq(x, u, p, zs)
+        slow(x, zs, u, p, f1c)
+
+
+@jit
+def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat, adapt):
+    """Advance ``(x, z)`` in place over ``dt``; return ``(min_margin, argmin, finite)``.
+
+    ``work`` is a ``(22 + N_COEF, W)`` scratch array with ``W >= max(n_x, n_z, n_u)``,
+    ``bmat`` an ``(n_x, n_z)`` scratch; ``u`` ``(n_u,)`` receives the feedback at the final
+    state; ``cval`` ``(n_c,)`` is scratch. ``coef`` is the table of :func:`etd_coefficients`
+    for the sub-step ``dt / n_sub``.
+
+    ``adapt = [rtol, atol, h_last]``: with ``rtol > 0`` the sub-step is adapted (never longer
+    than ``dt / n_sub``) by the embedded third-order estimate of classical RK4,
+    :math:`\\tfrac h6\\|N_x(y_{n+1}) - N_x(Y_4)\\|` in the slow components (``N_x`` the
+    remainder with the sub-step's frozen ``B``), whose last evaluation is reused as the next
+    sub-step's first (first same as last). A state-feedback
+    law (e.g. a CBF filter, whose closed loop has eigenvalues down to about -1e4/s where two
+    constraints compete in the log-sum-exp) makes the closed loop stiff where the open loop
+    is not; this keeps it accurate there and costs little elsewhere. ``h_last`` carries the
+    step size to the next call.
+
+    Where the dynamics change mode inside a sub-step (the kink of a projected flow,
+    ``switch_function`` changing sign), the crossing time is located by the Illinois variant of
+    regula falsi, the sub-step is split there and the projection applied at the kink.
+    """
+    h_max = dt / n_sub
+    stiff = eps > 0.0
+    rtol, atol = adapt[0], adapt[1]
+    adaptive = rtol > 0.0
+    x0, z0 = work[14, :n_x], work[15, :n_z]
+    f1c, kx4 = work[18, :n_x], work[3, :n_x]
+    coef_t = work[22:22 + N_COEF, :n_z]
+    h_coef = -1.0  # the sub-step that coef_t currently holds
+    best, arg = stage_margin(x, p, cval, math.inf, -1)
+    h = h_max
+    if adaptive and 0.0 < adapt[2] < h_max:
+        h = adapt[2]
+    h_min = dt * 1e-7
+    t = 0.0
+    have_k1 = False
+    fac = 1.0
+    while t < dt * (1.0 - 1e-12):
+        if h > dt - t:
+            h = dt - t
+        if h == h_max:
+            c = coef
+        else:
+            if h != h_coef:
+                etd_coefficients(diag, eps, h, coef_t)
+                h_coef = h
+            c = coef_t
+        for i in range(n_x):
+            x0[i] = x[i]
+        for i in range(n_z):
+            z0[i] = z[i]
+        d0 = switch(z, x, z0, p)
+        b1, a1 = substep(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
+                         best, arg, have_k1)
+        d1 = switch(z, x, z0, p)
+        if stiff and d0 > 0.0 and d1 < 0.0:
+            # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0.
+            lo, hi, f_lo, f_hi = 0.0, 1.0, d0, d1
+            side = 0
+            theta = 1.0
+            for _it in range(40):
+                theta = (lo * f_hi - hi * f_lo) / (f_hi - f_lo)
+                for i in range(n_x):
+                    x[i] = x0[i]
+                for i in range(n_z):
+                    z[i] = z0[i]
+                etd_coefficients(diag, eps, theta * h, coef_t)
+                substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
+                        work, bmat, best, arg, False)
+                f_t = switch(z, x, z0, p)
+                if abs(f_t) <= 1e-14 * (1.0 + abs(d0)) or hi - lo < 1e-13:
+                    break
+                if f_t < 0.0:
+                    hi, f_hi = theta, f_t
+                    if side == -1:
+                        f_lo *= 0.5
+                    side = -1
+                else:
+                    lo, f_lo = theta, f_t
+                    if side == 1:
+                        f_hi *= 0.5
+                    side = 1
+            # accept [0, theta h] (re-run for the margins), project, finish the sub-step
+            for i in range(n_x):
+                x[i] = x0[i]
+            for i in range(n_z):
+                z[i] = z0[i]
+            best, arg = substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
+                                work, bmat, best, arg, False)
+            project(z, p)
+            etd_coefficients(diag, eps, (1.0 - theta) * h, coef_t)
+            best, arg = substep(x, z, a, eps, (1.0 - theta) * h, coef_t, diag, p, fp, stats,
+                                u, cval, work, bmat, best, arg, False)
+            h_coef = -1.0
+            if stiff:
+                project(z, p)
+            have_k1 = False
+        else:
+            if stiff:
+                project(z, p)
+            if adaptive:
+                cache_k1(x, z, a, eps, p, fp, stats, u, work)
+                err = 0.0
+                for i in range(n_x):
+                    # remainder N_x at y_{n+1} with the sub-step's frozen B, against k4
+                    r5 = f1c[i]
+                    if stiff:
+                        for j in range(n_z):
+                            r5 -= bmat[i, j] * z[j]
+                    sc = atol + rtol * max(abs(x[i]), abs(x0[i]))
+                    e = h / 6.0 * abs(r5 - kx4[i]) / sc
+                    if e > err:
+                        err = e
+                if not math.isfinite(err):
+                    err = 1e10
+                fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 * err ** -0.25))
+                if err > 1.0 and h > h_min:
+                    for i in range(n_x):
+                        x[i] = x0[i]
+                    for i in range(n_z):
+                        z[i] = z0[i]
+                    h = max(h * fac, h_min)
+                    have_k1 = False
+                    continue
+                have_k1 = True
+            best, arg = b1, a1
+        t += h
+        if adaptive:
+            h = min(h * fac, h_max)
+        best, arg = stage_margin(x, p, cval, best, arg)
+        finite = True
+        for i in range(n_x):
+            if not math.isfinite(x[i]):
+                finite = False
+        for i in range(n_z):
+            if not math.isfinite(z[i]):
+                finite = False
+        if not finite:
+            return best, arg, False
+    if adaptive:
+        adapt[2] = h
+    if have_k1:
+        u1c = work[20, :n_u]
+        for i in range(n_u):
+            u[i] = u1c[i]
+    else:
+        fb(x, z, a, p, fp, u, stats)
+    if not stiff:
+        z_eq(x, u, p, z)
+    finite = True
+    for i in range(n_z):
+        if not math.isfinite(z[i]):
+            finite = False
+    return best, arg, finite
+
+
+@jit
+def step_ctx(y, a, ctx):
+    """:func:`step` on a packed state ``y = (x, z)`` and context ``ctx`` (see :class:`Layout`).
+
+    Writes ``[min_margin, argmin, finite, h(x), V(x, z), stats..., u...]`` into the output
+    block of ``ctx`` and returns ``finite``. ``V = h(x) - (z - z_eq(x, u))^T P (z - z_eq(x, u))``
+    is the composite barrier evaluated with the applied input ``u`` at the final state.
+    """
+    eps, dt, n_sub = ctx[0], ctx[1], int(ctx[2])
+    o_coef, o_diag, o_p, n_p = int(ctx[3]), int(ctx[4]), int(ctx[5]), int(ctx[6])
+    o_fp, n_fp, o_out, o_work = int(ctx[7]), int(ctx[8]), int(ctx[9]), int(ctx[10])
+    o_bmat, o_cval, o_lyap, n_c = int(ctx[11]), int(ctx[12]), int(ctx[13]), int(ctx[14])
+    w = int(ctx[15])
+    x = y[:n_x]
+    z = y[n_x:n_x + n_z]
+    coef = ctx[o_coef:o_coef + N_COEF * n_z].reshape((N_COEF, n_z))
+    diag = ctx[o_diag:o_diag + n_z]
+    p = ctx[o_p:o_p + n_p]
+    fp = ctx[o_fp:o_fp + n_fp]
+    out = ctx[o_out:o_out + OUT_U + n_u]
+    stats = out[OUT_STATS:OUT_STATS + N_STATS]
+    u = out[OUT_U:OUT_U + n_u]
+    work = ctx[o_work:o_work + (22 + N_COEF) * w].reshape((22 + N_COEF, w))
+    bmat = ctx[o_bmat:o_bmat + n_x * n_z].reshape((n_x, n_z))
+    cval = ctx[o_cval:o_cval + n_c]
+    lyap = ctx[o_lyap:o_lyap + n_z * n_z].reshape((n_z, n_z))
+    for i in range(N_STATS):
+        stats[i] = 0.0
+    adapt = ctx[16:19]
+    m, j, ok = step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
+                    adapt)
+    out[OUT_MARGIN] = m
+    out[OUT_ARGMIN] = j
+    out[OUT_FINITE] = 1.0 if ok else 0.0
+    grad = work[0, :n_x]
+    hx = barrier(x, p, grad)
+    zt = work[1, :n_z]
+    z_eq(x, u, p, zt)
+    for i in range(n_z):
+        zt[i] = z[i] - zt[i]
+    uq = 0.0
+    for i in range(n_z):
+        for k2 in range(n_z):
+            uq += zt[i] * lyap[i, k2] * zt[k2]
+    out[OUT_H] = hx
+    out[OUT_V] = hx - uq
+    return ok
+
+
+@jit
+def step_batch(Y, A, CTX, active):
+    """Batched :func:`step_ctx` over the leading axis (per-env ``eps`` in each context).
+
+    ``active[i] == False`` skips env ``i`` (e.g. an episode that already ended).
+    """
+    for e in range(Y.shape[0]):
+        if active[e]:
+            step_ctx(Y[e], A[e], CTX[e])

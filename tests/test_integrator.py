@@ -1,0 +1,224 @@
+"""Accuracy of sp_gym.integrate against the independent reference (DESIGN 3).
+
+The key acceptance: after 1 s of a fixed piecewise-constant input sequence, the package's
+``Integrator`` with the env defaults (dt = 0.01; arm 4, toy 2, plant 2 sub-steps) agrees with
+``reference_models.rollout`` (Radau, rtol 1e-10, atol 1e-12; the plant's projected flow and the
+reduced plant's QP switch integrated mode by mode with events) to 1e-6 relative, for every
+system and eps in {1e-4, 1e-3, 1e-2, 1e-1}, and for eps = 0 (the reduced model).
+
+The input pieces last 50 ms (the env steps at its default dt = 0.01 with each piece repeated
+five times): the reference's cost is dominated by the stiff transient after each input jump, so
+this keeps the suite fast while the integrator runs exactly as in the env. The reference runs
+once per case (session cache in conftest).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import sp_gym  # noqa: F401  (registers the envs)
+from sp_gym.integrate import HOLD, Integrator, python_feedback
+from sp_gym.systems import PlantOptimizerSystem, ToySystem
+
+EPS_FULL = [1e-4, 1e-3, 1e-2, 1e-1]
+SYSTEMS = ["arm", "toy", "plant"]
+TOL = 1e-6
+
+
+def _run_integrator(case, eps, actions, substeps=None):
+    it = Integrator(case.system(), eps, 0.01, case.substeps if substeps is None else substeps)
+    it.y[:] = case.y0
+    boundary = [it.y.copy()]
+    for a in actions:
+        assert it.step(np.ascontiguousarray(a, dtype=np.float64))
+        boundary.append(it.y.copy())
+    return it, np.array(boundary)
+
+
+@pytest.mark.parametrize("eps", EPS_FULL)
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_integrator_matches_reference_after_one_second(name, eps, cases, reference, relerr):
+    case = cases[name]
+    ref, switches = reference(case, eps)
+    it, _ = _run_integrator(case, eps, case.actions())
+    err = relerr(it.y, ref[-1])
+    assert err <= TOL, f"{name} eps={eps}: relative error {err:.3e} > {TOL}"
+    # the test is not vacuous: the state moved far from where it started
+    assert relerr(np.array(case.y0), ref[-1]) > 0.05
+    if name == "plant" and eps <= 1e-2:
+        # the multiplier really switched between active and inactive inside the pieces
+        kinds = {(a, b) for _, a, b in switches}
+        assert len(switches) >= 6 and kinds == {("active", "inactive"), ("inactive", "active")}
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_reduced_model_matches_reference(name, cases, reference, relerr):
+    case = cases[name]
+    ref, _ = reference(case, 0.0)
+    it, _ = _run_integrator(case, 0.0, case.actions())
+    err = relerr(it.y, ref[-1])
+    assert err <= TOL, f"{name} eps=0: relative error {err:.3e}"
+    # with eps = 0 the fast state is algebraic: z = z_eq(x, u) with the last input
+    np.testing.assert_allclose(it.z, case.system().z_eq(it.x, case.actions()[-1]),
+                               rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize(("name", "eps"), [("arm", 1e-3), ("plant", 1e-2), ("toy", 0.0)])
+def test_env_steps_match_reference_and_bare_integrator(name, eps, cases, reference, relerr):
+    case = cases[name]
+    ref, _ = reference(case, eps)
+    env = gym.make(case.env_id, eps=eps)
+    obs, _ = env.reset(seed=0, options={"state": np.array(case.y0)})
+    for a in case.actions():
+        obs, _, terminated, truncated, info = env.step(a)
+        assert not terminated and not truncated and not info["nonfinite"]
+    y = np.concatenate([env.unwrapped.x, env.unwrapped.z])
+    assert relerr(y, ref[-1]) <= TOL
+    np.testing.assert_array_equal(obs, y.astype(np.float32))
+    # the env is a thin adapter: the same numbers as the bare integrator
+    it, _ = _run_integrator(case, eps, case.actions())
+    np.testing.assert_allclose(y, it.y, rtol=1e-13, atol=1e-13)
+    env.close()
+
+
+def test_plant_multiplier_stays_nonnegative_and_eps0_plant_tracks_qp(cases):
+    case = cases["plant"]
+    system = case.system()
+    it = Integrator(system, 1e-2, 0.01, 2)
+    it.y[:] = case.y0
+    lam_positive = 0
+    for a in case.actions():
+        it.step(np.ascontiguousarray(a))
+        assert it.z[1] >= 0.0
+        lam_positive += it.z[1] > 0.0
+    assert 0 < lam_positive < len(case.actions())  # both modes occurred at step ends
+    it0 = Integrator(system, 0.0, 0.01, 2)
+    it0.y[:] = case.y0
+    for a in case.actions():
+        it0.step(np.ascontiguousarray(a))
+        np.testing.assert_allclose(it0.z, system.qp_solution(it0.x[0], a[0]), rtol=0, atol=1e-14)
+
+
+# --------------------------------------------------------------------------------------------
+# feedback inside the step
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("eps", [0.0, 1e-3, 0.1])
+def test_stage_feedback_matches_exact_linear_closed_loop(eps):
+    """Toy with u = -k x + a: a linear ODE whose exact solution is a matrix exponential.
+
+    A law held for dt (sample-and-hold) is O(dt) off; re-evaluated at the stages it is exact to
+    the integrator's accuracy.
+    """
+    k, a, dt, n = 2.0, 0.3, 0.01, 100
+    system = ToySystem()
+    fb = python_feedback(lambda x, z, act: -k * x + act, 1)
+    it = Integrator(system, eps, dt, 2, fb)
+    y0 = np.array([0.4, -0.2])
+    it.y[:] = y0
+    for _ in range(n):
+        it.step(np.array([a]))
+    t = n * dt
+    if eps > 0:
+        # y' = A y + c, with x' = z - x, eps z' = (1 - k) x - z + a
+        mat = np.array([[-1.0, 1.0], [(1.0 - k) / eps, -1.0 / eps]])
+        c = np.array([0.0, a / eps])
+        aug = np.zeros((3, 3))
+        aug[:2, :2], aug[:2, 2] = mat, c
+        exact = (expm(aug * t) @ np.append(y0, 1.0))[:2]
+    else:  # reduced: x' = -k x + a, z = z_eq = u + x = (1 - k) x + a
+        x_t = a / k + (y0[0] - a / k) * math.exp(-k * t)
+        exact = np.array([x_t, (1.0 - k) * x_t + a])
+    np.testing.assert_allclose(it.y, exact, rtol=TOL, atol=1e-8)
+    # sample-and-hold of the same law over each dt is visibly worse
+    held = Integrator(system, eps, dt, 2, HOLD)
+    held.y[:] = y0
+    for _ in range(n):
+        held.step(np.array([-k * held.x[0] + a]))
+    assert np.max(np.abs(held.y - exact)) > 100 * np.max(np.abs(it.y - exact))
+
+
+def test_python_feedback_hold_matches_compiled_hold(cases, reference, relerr):
+    """The uncompiled stepper (a Python law) agrees with the reference like the compiled one."""
+    case = cases["arm"]
+    ref, _ = reference(case, 1e-3)
+    fb = python_feedback(lambda x, z, act: act, 2)
+    it = Integrator(case.system(), 1e-3, 0.01, case.substeps, fb)
+    it.y[:] = case.y0
+    for a in case.actions():
+        it.step(np.ascontiguousarray(a))
+    assert relerr(it.y, ref[-1]) <= TOL
+
+
+def test_step_reports_nonfinite_state():
+    it = Integrator(ToySystem(), 0.1, 0.01, 2)
+    it.y[:] = [0.0, 0.0]
+    assert it.step(np.array([1.0]))
+    assert not it.step(np.array([1e308]))  # u / eps overflows
+
+
+def test_integrator_is_deterministic_and_eps_independent_in_cost(cases):
+    case = cases["arm"]
+    a, _ = _run_integrator(case, 1e-4, case.actions())
+    b, _ = _run_integrator(case, 1e-4, case.actions())
+    np.testing.assert_array_equal(a.y, b.y)
+    # the ETDRK4 scheme needs no more sub-steps for small eps on the arm (exact linear part)
+    assert a.n_sub == case.substeps
+
+
+# --------------------------------------------------------------------------------------------
+# known failures (see the report): remove the xfail once fixed
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "BUG: the plant's kink (multiplier reaching 0 inside a sub-step) is located at the wrong "
+    "time: integrate.py's regula falsi root-finds switch(z(theta h)) computed by a sub-step "
+    "whose stages already apply the projection (project_fast at the stages, and "
+    "optimizer.fast's `z[1] > 0 or c < 0` mode test), so the function is discontinuous and "
+    "has a spurious root (theta 0.63 instead of 0.32 here); one step is off by ~8e-6."))
+def test_plant_kink_in_one_step_is_located_accurately(rm, relerr):
+    system = PlantOptimizerSystem()
+    y0 = np.array([0.2, 2.0, 0.3])  # lambda > 0 and falling: it reaches 0 within the step
+    pi = np.array([1.5])
+    ref, switches = rm.rollout("plant", y0, pi[None], 0.01, 1e-2, return_switches=True)
+    assert [s[1:] for s in switches] == [("active", "inactive")]
+    it = Integrator(system, 1e-2, 0.01, 2)
+    it.y[:] = y0
+    it.step(pi)
+    assert relerr(it.y, ref[-1]) <= TOL
+
+
+_SEQUENCE_BUGS = {
+    "arm": (
+        "BUG: with the env default of 4 sub-steps the arm at eps = 1e-4 misses the 1e-6 "
+        "acceptance on some input sequences (here 1.3e-6; 4 of 9 sampled sequences of 10-100 ms "
+        "pieces fail, errors 1.0e-6 to 1.3e-6). It is discretisation error (it converges with "
+        "more sub-steps, at reduced order in the stiff limit): the default substeps=4 "
+        "(envs/arm_motor.py) / integrate.n_substeps leave no margin."
+    ),
+    "plant": (
+        "BUG: the plant's mislocated kink (see test_plant_kink_in_one_step_is_located_accurately)"
+        " leaves 2.5e-6 after 1 s on this sequence (pi_des in [-6, 2] held 0.1 s, seed 11)."
+    ),
+}
+
+
+@pytest.mark.parametrize(
+    ("name", "eps", "seed"),
+    [pytest.param("arm", 1e-4, 2, marks=pytest.mark.xfail(strict=True, reason=_SEQUENCE_BUGS["arm"])),
+     pytest.param("plant", 1e-2, 11,
+                  marks=pytest.mark.xfail(strict=True, reason=_SEQUENCE_BUGS["plant"]))],
+)
+def test_other_sequences_after_one_second(name, eps, seed, cases, reference, relerr):
+    """The acceptance on further sequences of the same distribution (100 ms pieces)."""
+    case = cases[name]
+    ref, _ = reference(case, eps, seed=seed, hold=10)
+    it, _ = _run_integrator(case, eps, case.actions(seed=seed, hold=10))
+    assert relerr(it.y, ref[-1]) <= TOL
