@@ -35,6 +35,13 @@ def _rollout(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reproduce(args: argparse.Namespace) -> int:
+    from sp_gym.reproduce import run
+
+    run(args.experiment, args.out, figures=not args.no_figures)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sp-gym", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -45,6 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     ro.add_argument("--steps", type=int, default=1000)
     ro.add_argument("--seed", type=int, default=0)
     ro.set_defaults(func=_rollout)
+    rp = sub.add_parser("reproduce", help="run the paper's experiments: figures, CSVs, summary.json")
+    rp.add_argument("experiment", nargs="?", default="all", choices=["all", "toy", "arm", "optimizer"])
+    rp.add_argument("--out", default="reproduce_out", help="output directory (default: reproduce_out)")
+    rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rp.set_defaults(func=_reproduce)
     return parser
 
 

@@ -369,11 +369,11 @@ def test_overflowing_state_terminates_with_finite_observation():
     ids=["huge-action", "reset-near-overflow"],
 )
 @pytest.mark.xfail(strict=True, reason=(
-    "BUG: SlowFastEnv.step (sp_gym/envs/base.py) only checks the float64 state for finiteness; "
-    "a state beyond float32 range gives an inf observation from _observation() "
-    "(`self._integrator.y.astype(np.float32)`) and an inf/-inf reward with terminated=False "
-    "and nonfinite=False (a silent inf); the nonfinite branch also returns the previous state, "
-    "which after a near-overflow reset is itself inf in float32."))
+    "BUG: SlowFastEnv.step (sp_gym/envs/base.py, `finite = it.step(a)` / `if not finite`) only "
+    "checks the float64 state; a state beyond float32 range becomes an inf observation in "
+    "_observation() (`self._integrator.y.astype(np.float32)`) with an inf/-inf reward, "
+    "terminated=False and nonfinite=False (a silent inf). The nonfinite branch also returns "
+    "the previous state, which after a near-overflow reset is itself inf in float32."))
 def test_state_beyond_observation_range_terminates_with_finite_observation(state, action):
     env = gym.make("sp_gym/Toy-v0", eps=0.1)
     with warnings.catch_warnings():

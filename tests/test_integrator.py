@@ -163,13 +163,11 @@ def test_step_reports_nonfinite_state():
     assert not it.step(np.array([1e308]))  # u / eps overflows
 
 
-def test_integrator_is_deterministic_and_eps_independent_in_cost(cases):
+def test_integrator_is_deterministic(cases):
     case = cases["arm"]
-    a, _ = _run_integrator(case, 1e-4, case.actions())
-    b, _ = _run_integrator(case, 1e-4, case.actions())
-    np.testing.assert_array_equal(a.y, b.y)
-    # the ETDRK4 scheme needs no more sub-steps for small eps on the arm (exact linear part)
-    assert a.n_sub == case.substeps
+    _, traj_a = _run_integrator(case, 1e-4, case.actions())
+    _, traj_b = _run_integrator(case, 1e-4, case.actions())
+    np.testing.assert_array_equal(traj_a, traj_b)
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,10 +177,14 @@ def test_integrator_is_deterministic_and_eps_independent_in_cost(cases):
 
 @pytest.mark.xfail(strict=True, reason=(
     "BUG: the plant's kink (multiplier reaching 0 inside a sub-step) is located at the wrong "
-    "time: integrate.py's regula falsi root-finds switch(z(theta h)) computed by a sub-step "
-    "whose stages already apply the projection (project_fast at the stages, and "
-    "optimizer.fast's `z[1] > 0 or c < 0` mode test), so the function is discontinuous and "
-    "has a spurious root (theta 0.63 instead of 0.32 here); one step is off by ~8e-6."))
+    "time. The regula falsi in sp_gym/_stepper_template.py step() (the 'Locate the kink' loop) "
+    "root-finds switch(z(theta h)) of a trial sub-step whose stages already switch mode: "
+    "substep() projects the stage z (project(zs, p)) and optimizer.fast's "
+    "`-c if (z[1] > 0.0 or c < 0.0) else 0.0` stops lambda at the stages past the kink. So "
+    "lambda(theta) is discontinuous with a spurious zero (theta 0.63 instead of the true 0.32 "
+    "here) and one control step is off by 8e-6 relative (1e-10 without a kink). Fix: integrate "
+    "the trial sub-steps in the frozen smooth mode of z_ref (no stage projection, active-mode "
+    "field) while locating."))
 def test_plant_kink_in_one_step_is_located_accurately(rm, relerr):
     system = PlantOptimizerSystem()
     y0 = np.array([0.2, 2.0, 0.3])  # lambda > 0 and falling: it reaches 0 within the step

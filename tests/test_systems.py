@@ -403,20 +403,25 @@ def test_soft_min_gradient_bounds_and_value_only_variant():
             assert s == pytest.approx(-math.log(np.exp(-rho * v).sum()) / rho, rel=1e-12, abs=1e-12)
 
 
-@pytest.mark.parametrize("shift", [1e3, -1e3, 1e6, -1e6, 1e300])
+@pytest.mark.parametrize("shift", [1e3, -1e3, 1e6, -1e6, 1e300, -1e300])
 def test_soft_min_is_stable_for_huge_arguments(shift):
+    """rho * h far beyond exp's range: no overflow / NaN, and the log-sum-exp bounds hold."""
     rho = 50.0
-    base = np.array([0.0, 1e-3, 0.02, 5.0, 1e3])
-    values = shift + base if abs(shift) < 1e100 else np.array([shift, 2.0 * shift])
-    grads = np.eye(values.size)[:, :3] if values.size >= 3 else np.ones((values.size, 3))
-    g = np.empty(3)
-    with np.errstate(all="raise"):
+    if abs(shift) < 1e100:
+        values = shift + np.array([0.0, 1e-3, 0.02, 5.0, 1e3])
+    else:
+        values = np.array([shift, 0.5 * shift, 0.0])
+    grads = np.eye(values.size)  # so the gradient is the vector of softmax weights
+    g = np.empty(values.size)
+    with np.errstate(all="raise"):  # effective where the kernels run uncompiled
         s = barriers.soft_min(values, grads, rho, g)
         s_val = barriers.soft_min_value(values, rho)
     assert np.isfinite(s) and np.all(np.isfinite(g)) and s == s_val
     m = values.min()
-    assert m - math.log(values.size) / rho - 1e-9 * abs(m) <= s <= m + 1e-9 * abs(m)
-    assert abs(np.sum(g) - 1.0) < 1e-12 or values.size < 3  # softmax weights sum to one
+    slack = 1e-12 * abs(m)  # round-off of m itself
+    assert m - math.log(values.size) / rho - slack <= s <= m + slack
+    assert np.all(g >= 0.0) and abs(g.sum() - 1.0) < 1e-12
+    assert g[np.argmin(values)] == g.max()
 
 
 def test_soft_min_update_streams_to_soft_min():

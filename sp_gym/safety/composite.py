@@ -90,3 +90,132 @@ def composite_barrier(system: SlowFastSystem, x: Any, z: Any, policy: Callable[[
     h = (barrier(x) if barrier is not None else system.barrier(x))[0]
     zt = z - system.z_eq(x, np.asarray(policy(x), dtype=np.float64).reshape(-1))
     return float(h - zt @ system.lyapunov_P @ zt)
+
+
+@dataclass(frozen=True)
+class TheoremConstants:
+    """The constants of Theorem 1's proof (appendix) over the compact set :math:`C`.
+
+    Attributes:
+        L_f: Lipschitz constant of :math:`f` in :math:`z`.
+        L_h: :math:`\\sup_C \\|\\nabla h\\|`.
+        L_rs: :math:`\\sup_C \\|f(x, z^{eq}_\\pi(x), \\pi(x))\\|`.
+        L_zeq: :math:`\\sup_C \\|\\nabla z^{eq}_\\pi(x)\\|`, :math:`z^{eq}_\\pi(x) = z^{eq}(x, \\pi(x))`.
+        L_alpha: Lipschitz constant of :math:`\\alpha`.
+        b1, b2, b3, b4: Assumption 4's constants of :math:`U`.
+        eta: the robustness margin :math:`\\eta`.
+        exact: ``True`` where the suprema are exact to a grid, ``False`` for sampled estimates.
+    """
+
+    L_f: float
+    L_h: float
+    L_rs: float
+    L_zeq: float
+    L_alpha: float
+    b1: float
+    b2: float
+    b3: float
+    b4: float
+    eta: float
+    exact: bool = True
+
+    @property
+    def K1(self) -> float:  # noqa: N802
+        """:math:`K_1 = L_h L_f + b_4 L_{z^{eq}_\\pi} L_{rs}`."""
+        return self.L_h * self.L_f + self.b4 * self.L_zeq * self.L_rs
+
+    @property
+    def K2(self) -> float:  # noqa: N802
+        """:math:`K_2 = b_4 L_{z^{eq}_\\pi} L_f`."""
+        return self.b4 * self.L_zeq * self.L_f
+
+
+def eps_bar_from_constants(c: TheoremConstants, n_nu: int = 20001) -> tuple[float, float]:
+    """Theorem 1's :math:`\\bar\\epsilon = \\max_{\\nu\\in(0,1)} \\min\\{\\nu b_3/K_2,\\
+    4\\eta\\nu b_3/(K_1^2 + 4\\eta K_2),\\ (1-\\nu) b_3/(L_\\alpha b_2)\\}`; returns
+    ``(eps_bar, nu*)``. Zero (not certified) when ``b3 <= 0`` or ``eta <= 0``.
+    """
+    if c.b3 <= 0.0 or c.eta <= 0.0:
+        return 0.0, float("nan")
+    nu = np.linspace(0.0, 1.0, n_nu)[1:-1]
+    with np.errstate(divide="ignore"):
+        t1 = nu * c.b3 / c.K2 if c.K2 > 0 else np.full_like(nu, np.inf)
+        t2 = 4.0 * c.eta * nu * c.b3 / (c.K1 ** 2 + 4.0 * c.eta * c.K2)
+        t3 = (1.0 - nu) * c.b3 / (c.L_alpha * c.b2)
+    vals = np.minimum(np.minimum(t1, t2), t3)
+    k = int(np.argmax(vals))
+    # refine the maximiser (the min of monotone pieces is unimodal in nu)
+    lo, hi = nu[max(k - 1, 0)], nu[min(k + 1, nu.size - 1)]
+    f = lambda v: min(v * c.b3 / c.K2 if c.K2 > 0 else np.inf,  # noqa: E731
+                      4.0 * c.eta * v * c.b3 / (c.K1 ** 2 + 4.0 * c.eta * c.K2),
+                      (1.0 - v) * c.b3 / (c.L_alpha * c.b2))
+    for _ in range(100):
+        m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
+        if f(m1) < f(m2):
+            lo = m1
+        else:
+            hi = m2
+    v = 0.5 * (lo + hi)
+    return float(f(v)), float(v)
+
+
+def estimate_constants(system: SlowFastSystem, policy: Callable[[np.ndarray], np.ndarray],
+                       samples: np.ndarray, alpha: float, eta: float,
+                       bounds: BoundaryLayerBounds | None = None, exact: bool = False,
+                       refine: int = 0, in_set: Callable[[np.ndarray], bool] | None = None,
+                       fd_step: float = 1e-6) -> TheoremConstants:
+    """Estimate Theorem 1's constants by maximising over ``samples`` of :math:`C`.
+
+    The suprema are maxima over the samples (exact to the grid when ``samples`` is a grid of a
+    1-D :math:`C`), optionally improved by ``refine`` local Nelder-Mead searches started from the
+    best samples (kept inside :math:`C` by ``in_set``). Sampled suprema are *lower* bounds of the
+    true ones, so a sampled :math:`\\bar\\epsilon` is an estimate, not a certificate.
+    ``policy(x)`` is the closed-loop input :math:`\\pi(x)`; :math:`\\nabla z^{eq}_\\pi` is taken
+    by central differences of step ``fd_step``.
+    """
+    samples = np.atleast_2d(np.asarray(samples, dtype=np.float64))
+    n_x, n_z = system.n_x, system.n_z
+    bmat = np.empty((n_x, n_z))
+
+    def lf(x: np.ndarray) -> float:
+        system.kernels.slow_jac_z(x, system.p, bmat)
+        return float(np.linalg.norm(bmat, 2))
+
+    def lh(x: np.ndarray) -> float:
+        return float(np.linalg.norm(system.barrier(x)[1]))
+
+    def lrs(x: np.ndarray) -> float:
+        return float(np.linalg.norm(system.reduced(x, policy(x))))
+
+    def zeq_pi(x: np.ndarray) -> np.ndarray:
+        return system.z_eq(x, policy(x))
+
+    def lzeq(x: np.ndarray) -> float:
+        jac = np.empty((n_z, n_x))
+        for i in range(n_x):
+            e = np.zeros(n_x)
+            e[i] = fd_step
+            jac[:, i] = (zeq_pi(x + e) - zeq_pi(x - e)) / (2 * fd_step)
+        return float(np.linalg.norm(jac, 2))
+
+    def sup(fn: Callable[[np.ndarray], float]) -> float:
+        vals = np.array([fn(x) for x in samples])
+        best = float(np.max(vals))
+        if refine > 0:
+            from scipy.optimize import minimize
+
+            for k in np.argsort(vals)[-refine:]:
+                def neg(v: np.ndarray) -> float:
+                    if in_set is not None and not in_set(v):
+                        return 0.0
+                    return -fn(v)
+                res = minimize(neg, samples[k], method="Nelder-Mead",
+                               options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 400})
+                if in_set is None or in_set(res.x):
+                    best = max(best, -float(res.fun))
+        return best
+
+    b = bounds if bounds is not None else boundary_layer_bounds(system)
+    return TheoremConstants(
+        L_f=sup(lf), L_h=sup(lh), L_rs=sup(lrs), L_zeq=sup(lzeq), L_alpha=float(alpha),
+        b1=b.b1, b2=b.b2, b3=b.b3, b4=b.b4, eta=float(eta), exact=exact)
