@@ -9,6 +9,8 @@ a generated module file, so numba's on-disk cache works for it (closures are nev
 """
 # ruff: noqa: F821
 # --- template body ---
+# States beyond float32's range cannot be observed: they count as non-finite (NaN fails too).
+FLOAT32_MAX = 3.4028234663852886e38
 @jit
 def stage_margin(xs, p, cval, best, arg):
     cvals(xs, p, cval)
@@ -21,7 +23,7 @@ def stage_margin(xs, p, cval, best, arg):
 
 @jit
 def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
-            have_k1):
+            have_k1, frozen, z_ref):
     """One ETDRK4 sub-step of length ``h`` in place; the final ``z`` is *not* projected.
 
     With ``have_k1`` the first stage reuses the feedback and full derivatives cached at
@@ -71,7 +73,8 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
                 for j in range(n_z):
                     acc += bmat[i, j] * wz[j]
                 xs[i] += acc
-            project(zs, p)
+            if not frozen:
+                project(zs, p)
         if s > 0:
             best, arg = stage_margin(xs, p, cval, best, arg)
         # -- the nonlinear remainder N at the stage ----------------------------------------
@@ -89,7 +92,10 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
             fb(xs, zs, a, p, fp, u, stats)
             if stiff:
                 slow(xs, zs, u, p, kx)
-                fast(zs, xs, u, p, kz)
+                if frozen:
+                    fast_mode(zs, xs, u, p, z_ref, kz)
+                else:
+                    fast(zs, xs, u, p, kz)
             else:
                 z_eq(xs, u, p, zs)
                 slow(xs, zs, u, p, kx)
@@ -160,7 +166,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     rtol, atol = adapt[0], adapt[1]
     adaptive = rtol > 0.0
     x0, z0 = work[14, :n_x], work[15, :n_z]
-    f1c, kx4 = work[18, :n_x], work[3, :n_x]
+    f1c, g1c, kx4, kz4 = work[18, :n_x], work[19, :n_z], work[3, :n_x], work[7, :n_z]
     coef_t = work[22:22 + N_COEF, :n_z]
     h_coef = -1.0  # the sub-step that coef_t currently holds
     best, arg = stage_margin(x, p, cval, math.inf, -1)
@@ -172,8 +178,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     have_k1 = False
     fac = 1.0
     while t < dt * (1.0 - 1e-12):
-        if h > dt - t:
-            h = dt - t
+        h = min(h, dt - t)
         if h == h_max:
             c = coef
         else:
@@ -187,10 +192,15 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             z0[i] = z[i]
         d0 = switch(z, x, z0, p)
         b1, a1 = substep(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
-                         best, arg, have_k1)
+                         best, arg, have_k1, False, z0)
         d1 = switch(z, x, z0, p)
         if stiff and d0 > 0.0 and d1 < 0.0:
-            # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0.
+            # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0, integrating the trial
+            # sub-steps in the smooth mode of the start (no projection, no mode change inside),
+            # so that the switching function is a smooth function of theta.
+            zm = work[16, :n_z]
+            for i in range(n_z):
+                zm[i] = z0[i]
             lo, hi, f_lo, f_hi = 0.0, 1.0, d0, d1
             side = 0
             theta = 1.0
@@ -202,8 +212,8 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     z[i] = z0[i]
                 etd_coefficients(diag, eps, theta * h, coef_t)
                 substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                        work, bmat, best, arg, False)
-                f_t = switch(z, x, z0, p)
+                        work, bmat, best, arg, False, True, zm)
+                f_t = switch(z, x, zm, p)
                 if abs(f_t) <= 1e-14 * (1.0 + abs(d0)) or hi - lo < 1e-13:
                     break
                 if f_t < 0.0:
@@ -222,11 +232,11 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             for i in range(n_z):
                 z[i] = z0[i]
             best, arg = substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                                work, bmat, best, arg, False)
+                                work, bmat, best, arg, False, True, zm)
             project(z, p)
             etd_coefficients(diag, eps, (1.0 - theta) * h, coef_t)
             best, arg = substep(x, z, a, eps, (1.0 - theta) * h, coef_t, diag, p, fp, stats,
-                                u, cval, work, bmat, best, arg, False)
+                                u, cval, work, bmat, best, arg, False, False, z0)
             h_coef = -1.0
             if stiff:
                 project(z, p)
@@ -245,8 +255,16 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                             r5 -= bmat[i, j] * z[j]
                     sc = atol + rtol * max(abs(x[i]), abs(x0[i]))
                     e = h / 6.0 * abs(r5 - kx4[i]) / sc
-                    if e > err:
-                        err = e
+                    err = max(err, e)
+                if stiff:
+                    # fast components: the remainder's change weighted by its ETDRK4 weight
+                    # (h/6 where non-stiff; about eps/|D| where stiff, i.e. the change of the
+                    # quasi-steady state itself)
+                    for i in range(n_z):
+                        r5 = (g1c[i] - diag[i] * z[i]) / eps
+                        sc = atol + rtol * max(abs(z[i]), abs(z0[i]))
+                        e = abs(c[10, i]) * abs(r5 - kz4[i]) / sc
+                        err = max(err, e)
                 if not math.isfinite(err):
                     err = 1e10
                 fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 * err ** -0.25))
@@ -266,10 +284,10 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         best, arg = stage_margin(x, p, cval, best, arg)
         finite = True
         for i in range(n_x):
-            if not math.isfinite(x[i]):
+            if not abs(x[i]) < FLOAT32_MAX:
                 finite = False
         for i in range(n_z):
-            if not math.isfinite(z[i]):
+            if not abs(z[i]) < FLOAT32_MAX:
                 finite = False
         if not finite:
             return best, arg, False
@@ -285,7 +303,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         z_eq(x, u, p, z)
     finite = True
     for i in range(n_z):
-        if not math.isfinite(z[i]):
+        if not abs(z[i]) < FLOAT32_MAX:
             finite = False
     return best, arg, finite
 

@@ -9,7 +9,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from sp_gym.errors import InvalidParameterError
-from sp_gym.integrate import OUT_ARGMIN, OUT_H, OUT_MARGIN, OUT_V, Feedback, Integrator
+from sp_gym.integrate import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    OUT_ARGMIN,
+    OUT_H,
+    OUT_MARGIN,
+    OUT_V,
+    Feedback,
+    Integrator,
+)
 from sp_gym.systems.base import SlowFastSystem
 
 
@@ -53,13 +62,15 @@ class Trajectory:
 
 def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: Sequence[float],
              horizon: float, dt: float = 0.01, substeps: int = 4,
-             action: Sequence[float] | None = None) -> Trajectory:
+             action: Sequence[float] | None = None, rtol: float = DEFAULT_RTOL,
+             atol: float = DEFAULT_ATOL) -> Trajectory:
     """Run the closed loop ``u = feedback(x, z, action)`` of the *full* system for ``horizon``.
 
     ``eps = 0`` runs the reduced model. ``action`` (default zeros) is held constant; the
-    feedback law is evaluated at every integrator stage.
+    feedback law is evaluated at every integrator stage, with adaptive sub-steps of tolerance
+    ``rtol``/``atol``.
     """
-    it = Integrator(system, eps, dt, substeps, feedback)
+    it = Integrator(system, eps, dt, substeps, feedback, rtol=rtol, atol=atol)
     it.y[:] = np.asarray(y0, dtype=np.float64)
     a = np.zeros(system.n_u) if action is None else np.asarray(action, dtype=np.float64)
     n = int(round(horizon / dt))

@@ -140,11 +140,11 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
     y0 = np.zeros(6)
 
     def run(e: float) -> Trajectory:
-        return simulate(arm, e, fb, y0, horizon)
+        return simulate(arm, e, fb, y0, horizon, substeps=6)
 
     eps, runs, crit = _sweep(f"arm/{method}", eps_grid, run, progress, rtol, tol)
     progress("arm: reduced model")
-    base = simulate(arm, 0.0, fb, y0, horizon)
+    base = simulate(arm, 0.0, fb, y0, horizon, substeps=6)
     consts: TheoremConstants | None = None
     eps_bar, nu = float("nan"), float("nan")
     if certify:

@@ -125,7 +125,7 @@ def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> i
 
 
 @njit
-def _hold(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+def _hold(x, z, a, p, fp, u_out, stats):
     for i in range(u_out.shape[0]):
         u_out[i] = a[i]
 
@@ -169,7 +169,7 @@ HOLD = Feedback(_hold, np.zeros(0), "hold")
 def python_feedback(fn: Callable[[np.ndarray, np.ndarray, np.ndarray], Any], n_u: int) -> Feedback:
     """Wrap a Python callable ``fn(x, z, a) -> u`` as a :class:`Feedback` (uncompiled stepper)."""
 
-    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+    def kernel(x, z, a, p, fp, u_out, stats):
         u = np.asarray(fn(x, z, a), dtype=np.float64).reshape(-1)
         if u.shape != (n_u,):
             raise ValueError(f"feedback {fn!r} returned shape {u.shape}, expected ({n_u},)")
@@ -187,6 +187,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
     bindings = {
         "slow": k.slow, "fast": k.fast, "z_eq": k.z_eq, "cvals": k.constraint_values,
         "project": k.project_fast, "jac_z": k.slow_jac_z, "switch": k.switch_function,
+        "fast_mode": k.fast_in_mode,
         "barrier": k.barrier, "fb": fb_kernel,
     }
     constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u}

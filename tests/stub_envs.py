@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, ClassVar
 
 import numpy as np
@@ -15,7 +16,6 @@ from gymnasium import spaces
 
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.envs.toy import ToyEnv
-from sp_gym.systems import toy as toy_kernels
 from sp_gym.systems.base import SystemKernels
 from sp_gym.systems.toy import ToySystem
 
@@ -68,13 +68,9 @@ class RecordingToySystem(ToySystem):
     """The toy system with Python dynamics kernels that record their inputs."""
 
     name: ClassVar[str] = "recording-toy"
-    kernels: ClassVar[SystemKernels] = SystemKernels(
-        slow=_rec_slow, fast=_rec_fast, z_eq=_rec_z_eq,
-        reduced_affine=toy_kernels.reduced_affine,
-        constraint_values=toy_kernels.constraint_values, constraints=toy_kernels.constraints,
-        barrier=toy_kernels.barrier, project_fast=toy_kernels.project_fast,
-        slow_jac_z=toy_kernels.slow_jac_z, switch_function=toy_kernels.switch_function,
-    )
+    # the toy's kernels with the three that see the input replaced (the others stay compiled)
+    kernels: ClassVar[SystemKernels] = dataclasses.replace(
+        ToySystem.kernels, slow=_rec_slow, fast=_rec_fast, z_eq=_rec_z_eq)
 
 
 class RecordingSystemEnv(SlowFastEnv):

@@ -213,6 +213,11 @@ def test_env_info_v_equals_composite_barrier(env_id: str, filtered: bool) -> Non
         assert info["h"] == pytest.approx(base.system.barrier(x)[0], rel=1e-12, abs=1e-12)
         if not filtered:
             np.testing.assert_array_equal(info["u"], np.asarray(a, dtype=np.float64))
+        else:  # the policy of Theorem 1 is the filter itself: pi(x) = filter(x, a)
+            alpha, eta = (1.0, 0.1) if env_id == "sp_gym/Toy-v0" else (10.0, 0.1)
+            flt = CBFFilter(base.system, "half_sontag", alpha, eta, 0.1)
+            v_pi = composite_barrier(base.system, x, z, policy=lambda xx, a=a, f=flt: f(xx, a).u)
+            assert info["V"] == pytest.approx(v_pi, rel=1e-10, abs=1e-10)
         # the fast state is off the slow manifold (eps > 0): U > 0, so V < h
         assert info["V"] < info["h"]
     env.close()

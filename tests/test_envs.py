@@ -363,28 +363,24 @@ def test_overflowing_state_terminates_with_finite_observation():
     np.testing.assert_array_equal(np.concatenate([env.unwrapped.x, env.unwrapped.z]), y0)
 
 
-@pytest.mark.parametrize(
-    ("state", "action"),
-    [((0.0, 0.0), 1e300), ((1e308, 1e308), 1.0)],
-    ids=["huge-action", "reset-near-overflow"],
-)
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: SlowFastEnv.step (sp_gym/envs/base.py, `finite = it.step(a)` / `if not finite`) only "
-    "checks the float64 state; a state beyond float32 range becomes an inf observation in "
-    "_observation() (`self._integrator.y.astype(np.float32)`) with an inf/-inf reward, "
-    "terminated=False and nonfinite=False (a silent inf). The nonfinite branch also returns "
-    "the previous state, which after a near-overflow reset is itself inf in float32."))
-def test_state_beyond_observation_range_terminates_with_finite_observation(state, action):
+def test_state_beyond_observation_range_terminates_with_finite_observation():
+    """A state that leaves float32's range ends the episode like a NaN (never a silent inf)."""
     env = gym.make("sp_gym/Toy-v0", eps=0.1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the overflow's own RuntimeWarnings
-        env.reset(options={"state": np.array(state)})
+        env.reset(options={"state": np.array([0.0, 0.0])})
         for _ in range(3):
-            obs, reward, terminated, _, info = env.step(np.array([action]))
+            obs, reward, terminated, _, info = env.step(np.array([1e300]))
             if terminated:
                 break
     assert terminated and info["nonfinite"] is True
     assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+
+
+def test_reset_state_beyond_observation_range_raises():
+    env = gym.make("sp_gym/Toy-v0", eps=0.1)
+    with pytest.raises(ValueError, match="float32"):
+        env.reset(options={"state": np.array([1e308, 1e308])})
 
 
 # --------------------------------------------------------------------------------------------

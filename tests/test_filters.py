@@ -261,9 +261,9 @@ def test_zero_b_is_infeasible_or_solved() -> None:
     ud = np.array([1.5, -2.0])
     for method in METHODS:
         u, status, corr = filt(-0.3, [0.0, 0.0], ud, method)
-        assert status == FilterStatus.INFEASIBLE
+        assert status == FilterStatus.INFEASIBLE and corr == 0.0
         assert np.array_equal(u, ud)  # every input violates equally: nominal kept
-        u, status, corr = filt(0.3, [0.0, 0.0], ud, method)
+        u, status, _ = filt(0.3, [0.0, 0.0], ud, method)
         assert status == FilterStatus.SOLVED
         assert np.array_equal(u, ud)
 
@@ -307,7 +307,7 @@ def test_smooth_filters_converge_to_qp_monotonically(arm: ArmSystem, method: str
             errs = [np.linalg.norm(CBFFilter(arm, method, ARM_ALPHA, ARM_ETA, s)(x, ud).u - ref)
                     for s in SIGMAS]
             n_active += psi < 0
-            for e0, e1 in zip(errs, errs[1:]):
+            for e0, e1 in itertools.pairwise(errs):
                 # strictly decreasing until the error reaches round-off
                 assert e1 < e0 or e1 <= 1e-12 * (1 + np.linalg.norm(ref))
             assert errs[-1] <= 1e-2 * max(errs[0], 1e-300) + 1e-12 * (1 + np.linalg.norm(ref))
@@ -336,7 +336,7 @@ def test_smooth_filters_are_c1_across_psi_zero(arm: ArmSystem, method: str) -> N
         assert abs(a + b @ ud0) < 1e-9 * (1 + abs(a))
         d = b / np.sqrt(bb) + 0.3 * rng.normal(size=2)  # crosses psi = 0 transversally
         h = 1e-6 * (1 + np.abs(ud0).max())
-        left, right = _direction_derivatives(lambda v: flt(x, v).u, ud0, d, h)
+        left, right = _direction_derivatives(lambda v, x=x: flt(x, v).u, ud0, d, h)
         # both quotients approximate the derivative: the second derivative is bounded by
         # ~(b.d)^2 |b| / (sigma^(1/2) bb^2) near psi = 0, so they agree to O(h)
         np.testing.assert_allclose(left, right, rtol=1e-4, atol=1e-5 * np.abs(d).max())
@@ -345,7 +345,7 @@ def test_smooth_filters_are_c1_across_psi_zero(arm: ArmSystem, method: str) -> N
         np.testing.assert_allclose(left, expected, rtol=1e-4, atol=1e-5 * np.abs(d).max())
         # negative control: the exact QP is not C^1 there; its quotients differ by
         # -|b.d| b / |b|^2 (one side keeps u_des, the other projects)
-        ql, qr = _direction_derivatives(lambda v: qp(x, v).u, ud0, d, h)
+        ql, qr = _direction_derivatives(lambda v, x=x: qp(x, v).u, ud0, d, h)
         np.testing.assert_allclose(ql - qr, -abs(b @ d) / bb * b, rtol=1e-4, atol=1e-6)
 
 
@@ -609,10 +609,6 @@ def test_osqp_non_finite_inputs_fall_back(arm: ArmSystem) -> None:
     assert flt.n_failed == 3
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: OSQPFilter reports FALLBACK instead of INFEASIBLE for b = 0, a < 0 without input "
-    "bounds (sp_gym/safety/filters.py, OSQPFilter.__call__: the least-violation QP, with its "
-    "1e-6/1e-9 regularisation and eps 1e-9, stops at max_iter, so the FALLBACK branch is taken)"))
 def test_osqp_zero_gradient_is_infeasible() -> None:
     flt = OSQPFilter(ToySystem(ToyParams(beta=0.2)), alpha=1.0, eta=0.1)
     r = flt([0.0], [0.7])

@@ -171,20 +171,10 @@ def test_integrator_is_deterministic(cases):
 
 
 # --------------------------------------------------------------------------------------------
-# known failures (see the report): remove the xfail once fixed
+# regressions: a kink located inside one step; further input sequences of the acceptance
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: the plant's kink (multiplier reaching 0 inside a sub-step) is located at the wrong "
-    "time. The regula falsi in sp_gym/_stepper_template.py step() (the 'Locate the kink' loop) "
-    "root-finds switch(z(theta h)) of a trial sub-step whose stages already switch mode: "
-    "substep() projects the stage z (project(zs, p)) and optimizer.fast's "
-    "`-c if (z[1] > 0.0 or c < 0.0) else 0.0` stops lambda at the stages past the kink. So "
-    "lambda(theta) is discontinuous with a spurious zero (theta 0.63 instead of the true 0.32 "
-    "here) and one control step is off by 8e-6 relative (1e-10 without a kink). Fix: integrate "
-    "the trial sub-steps in the frozen smooth mode of z_ref (no stage projection, active-mode "
-    "field) while locating."))
 def test_plant_kink_in_one_step_is_located_accurately(rm, relerr):
     system = PlantOptimizerSystem()
     y0 = np.array([0.2, 2.0, 0.3])  # lambda > 0 and falling: it reaches 0 within the step
@@ -197,26 +187,9 @@ def test_plant_kink_in_one_step_is_located_accurately(rm, relerr):
     assert relerr(it.y, ref[-1]) <= TOL
 
 
-_SEQUENCE_BUGS = {
-    "arm": (
-        "BUG: with the env default of 4 sub-steps the arm at eps = 1e-4 misses the 1e-6 "
-        "acceptance on some input sequences (here 1.3e-6; 4 of 9 sampled sequences of 10-100 ms "
-        "pieces fail, errors 1.0e-6 to 1.3e-6). It is discretisation error (it converges with "
-        "more sub-steps, at reduced order in the stiff limit): the default substeps=4 "
-        "(envs/arm_motor.py) / integrate.n_substeps leave no margin."
-    ),
-    "plant": (
-        "BUG: the plant's mislocated kink (see test_plant_kink_in_one_step_is_located_accurately)"
-        " leaves 2.5e-6 after 1 s on this sequence (pi_des in [-6, 2] held 0.1 s, seed 11)."
-    ),
-}
-
-
 @pytest.mark.parametrize(
     ("name", "eps", "seed"),
-    [pytest.param("arm", 1e-4, 2, marks=pytest.mark.xfail(strict=True, reason=_SEQUENCE_BUGS["arm"])),
-     pytest.param("plant", 1e-2, 11,
-                  marks=pytest.mark.xfail(strict=True, reason=_SEQUENCE_BUGS["plant"]))],
+    [("arm", 1e-4, 2), ("plant", 1e-2, 11)],
 )
 def test_other_sequences_after_one_second(name, eps, seed, cases, reference, relerr):
     """The acceptance on further sequences of the same distribution (100 ms pieces)."""

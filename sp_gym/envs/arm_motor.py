@@ -80,7 +80,7 @@ class ArmMotorEnv(SlowFastEnv):
     |-----------------|----------------|--------------------------------------------------------|
     | ``eps``         | ``0.005``      | inductance L (H); ``0`` = reduced model                |
     | ``dt``          | ``0.01``       | control period (s)                                     |
-    | ``substeps``    | ``4``          | ETDRK4 sub-steps per control period                    |
+    | ``substeps``    | ``6``          | ETDRK4 sub-steps per control period                    |
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
     | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
     | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
@@ -102,7 +102,7 @@ class ArmMotorEnv(SlowFastEnv):
         self,
         eps: float = 0.005,
         dt: float = 0.01,
-        substeps: int = 4,
+        substeps: int = 6,
         q_target: Any = (math.pi, 0.0),
         init_noise: float = 0.01,
         violation_tol: float = 1e-6,
@@ -135,6 +135,10 @@ class ArmMotorEnv(SlowFastEnv):
         e1, e2 = y[0] - self.q_target[0], y[1] - self.q_target[1]
         return -(e1 * e1 + e2 * e2 + 0.1 * (y[2] * y[2] + y[3] * y[3])
                  + 1e-4 * (a[0] * a[0] + a[1] * a[1]))
+
+    def is_success(self) -> bool:
+        """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
+        return self.distance_to_target() < math.radians(5.0)
 
     def distance_to_target(self) -> float:
         """:math:`\\|q - q_{target}\\|` (rad)."""

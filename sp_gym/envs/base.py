@@ -25,6 +25,9 @@ from sp_gym.integrate import (
 )
 from sp_gym.systems.base import SlowFastSystem, check_eps, check_finite_positive
 
+#: States beyond this magnitude cannot be observed in float32; they end the episode like NaN.
+_OBS_LIMIT = float(np.finfo(np.float32).max)
+
 #: The ``info`` keys every env step reports (stable; wrappers add prefixed keys beside them).
 INFO_KEYS: tuple[str, ...] = (
     "eps", "min_margin", "min_margin_constraint", "cost", "h", "V", "u", "nonfinite",
@@ -52,8 +55,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     ``V``                     composite barrier :math:`h(x) - U(z - z^{eq}(x, u))` at the end,
                               with ``u`` the applied input there
     ``u``                     the input applied at the end of the step (float64 array)
-    ``nonfinite``             ``True`` if the state became non-finite (the episode then
-                              terminates and the observation is the last finite state)
+    ``nonfinite``             ``True`` if the state became non-finite or left the float32
+                              range of the observation (the episode then terminates and the
+                              observation is the last finite state)
     ========================= ===============================================================
     """
 
@@ -130,6 +134,32 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._integrator.set_feedback(feedback)
         self._integrator.y[:] = y
 
+    def set_eps(self, eps: float) -> None:
+        """Change the timescale parameter (e.g. per episode); the state and feedback law stay."""
+        eps = check_eps(eps)
+        self._check_eps_allowed(eps)
+        y = self._integrator.y.copy()
+        it = self._integrator
+        self._integrator = Integrator(self.system, eps, self.dt, self.substeps, it.feedback,
+                                      rtol=it.rtol, atol=it.atol)
+        self._integrator.y[:] = y
+        self.eps = eps
+
+    def set_tolerances(self, rtol: float, atol: float | None = None) -> None:
+        """Tolerances of the adaptive sub-stepping under a feedback law (``rtol=0``: fixed)."""
+        it = self._integrator
+        it.rtol = check_finite_positive("rtol", rtol, allow_zero=True)
+        if atol is not None:
+            it.atol = check_finite_positive("atol", atol)
+        self.set_feedback(it.feedback)
+
+    def _check_eps_allowed(self, eps: float) -> None:
+        """Hook: subclasses may restrict ``eps`` (e.g. the exact-QP plant needs ``eps = 0``)."""
+
+    def is_success(self) -> bool:
+        """Task success at the current state (env-specific; see each env's docstring)."""
+        raise NotImplementedError
+
     # -- gymnasium API -------------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -152,9 +182,10 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             y = np.asarray(state, dtype=np.float64).reshape(-1)
             n = self._integrator.y.shape[0]
-            if y.shape != (n,) or not np.all(np.isfinite(y)):
+            if y.shape != (n,) or not np.all(np.abs(y) < _OBS_LIMIT):
                 raise InvalidParameterError(
-                    f"options['state'] must be {n} finite numbers (x then z), got {state!r}"
+                    f"options['state'] must be {n} finite numbers (x then z) within the float32 "
+                    f"range of the observation, got {state!r}"
                 )
         self._integrator.y[:] = y
         self._on_reset()
@@ -165,7 +196,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         a = self._check_action(action)
         it = self._integrator
         self._y_prev[:] = it.y
-        finite = it.step(a)
+        finite = it.step(a)  # False also beyond float32's range (see the stepper)
         out = it.out
         if not finite:
             it.y[:] = self._y_prev

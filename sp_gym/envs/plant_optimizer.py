@@ -129,6 +129,16 @@ class PlantOptimizerEnv(SlowFastEnv):
         e = self._integrator.y[0] - self.x_target
         return -(0.01 * e * e + 0.001 * a[0] * a[0])
 
+    def is_success(self) -> bool:
+        """``x`` within 0.5 of the reachable point nearest the target, ``clip(x_target, x_lo, x_hi)``."""
+        prm = self.system.params
+        return bool(abs(self._integrator.y[0] - np.clip(self.x_target, prm.x_lo, prm.x_hi)) < 0.5)
+
+    def _check_eps_allowed(self, eps: float) -> None:
+        if self.optimizer == "exact" and eps != 0.0:
+            raise InvalidParameterError(
+                f'optimizer="exact" is the eps -> 0 limit; cannot set eps={eps!r}')
+
     def _draw(self, surface: Any) -> None:
         from sp_gym.envs.rendering import draw_interval
 

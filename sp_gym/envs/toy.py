@@ -102,6 +102,11 @@ class ToyEnv(SlowFastEnv):
         e = self._integrator.y[0] - self.x_target
         return -(e * e + 0.01 * a[0] * a[0])
 
+    def is_success(self) -> bool:
+        """``x`` within 0.1 of the reachable point nearest the target, ``clip(x_target, -beta, beta)``."""
+        beta = self.system.params.beta
+        return bool(abs(self._integrator.y[0] - np.clip(self.x_target, -beta, beta)) < 0.1)
+
     def _draw(self, surface: Any) -> None:
         from sp_gym.envs.rendering import draw_interval
 

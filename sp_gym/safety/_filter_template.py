@@ -7,7 +7,7 @@ the dimensions ``n_x``, ``n_u``, the decorator ``jit``, and from :mod:`sp_gym.sa
 # ruff: noqa: F821
 # --- template body ---
 @jit
-def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+def kernel(x, z, a, p, fp, u_out, stats):
     """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
     alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
     n_nom = int(fp[_FP_NNOM])
@@ -37,5 +37,4 @@ def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
     stats[0] += 1.0  # STAT_EVALS
     if status >= 1:
         stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
-    if corr > stats[4]:
-        stats[4] = corr  # STAT_MAX_CORRECTION
+    stats[4] = max(stats[4], corr)  # STAT_MAX_CORRECTION

@@ -45,8 +45,7 @@ def soft_min(values: np.ndarray, grads: np.ndarray, rho: float, grad_out: np.nda
     n_c = values.shape[0]
     m = values[0]
     for j in range(1, n_c):
-        if values[j] < m:
-            m = values[j]
+        m = min(m, values[j])
     total = 0.0
     for j in range(n_c):
         total += math.exp(-rho * (values[j] - m))
@@ -64,8 +63,7 @@ def soft_min_value(values: np.ndarray, rho: float) -> float:
     """Value-only :func:`soft_min` (same stable formula)."""
     m = values[0]
     for j in range(1, values.shape[0]):
-        if values[j] < m:
-            m = values[j]
+        m = min(m, values[j])
     total = 0.0
     for j in range(values.shape[0]):
         total += math.exp(-rho * (values[j] - m))

@@ -120,12 +120,12 @@ class TheoremConstants:
     exact: bool = True
 
     @property
-    def K1(self) -> float:  # noqa: N802
+    def K1(self) -> float:
         """:math:`K_1 = L_h L_f + b_4 L_{z^{eq}_\\pi} L_{rs}`."""
         return self.L_h * self.L_f + self.b4 * self.L_zeq * self.L_rs
 
     @property
-    def K2(self) -> float:  # noqa: N802
+    def K2(self) -> float:
         """:math:`K_2 = b_4 L_{z^{eq}_\\pi} L_f`."""
         return self.b4 * self.L_zeq * self.L_f
 
@@ -146,7 +146,7 @@ def eps_bar_from_constants(c: TheoremConstants, n_nu: int = 20001) -> tuple[floa
     k = int(np.argmax(vals))
     # refine the maximiser (the min of monotone pieces is unimodal in nu)
     lo, hi = nu[max(k - 1, 0)], nu[min(k + 1, nu.size - 1)]
-    f = lambda v: min(v * c.b3 / c.K2 if c.K2 > 0 else np.inf,  # noqa: E731
+    f = lambda v: min(v * c.b3 / c.K2 if c.K2 > 0 else np.inf,
                       4.0 * c.eta * v * c.b3 / (c.K1 ** 2 + 4.0 * c.eta * c.K2),
                       (1.0 - v) * c.b3 / (c.L_alpha * c.b2))
     for _ in range(100):

@@ -146,7 +146,7 @@ def apply_filter(a, b, u_des, method, sigma, u_out):
 
 
 @njit_inline
-def action_nominal(x, a, p, nom, out):  # noqa: ARG001
+def action_nominal(x, a, p, nom, out):
     """The default nominal: the action itself, ``u_des = a``."""
     for i in range(out.shape[0]):
         out[i] = a[i]
@@ -306,7 +306,7 @@ def python_filter_feedback(flt: CBFFilter | OSQPFilter,
                            ) -> Feedback:
     """Stage feedback from a Python-level filter (uncompiled: slower, fully general)."""
 
-    def kernel(x, z, a, p, fp, u_out, stats):  # noqa: ARG001
+    def kernel(x, z, a, p, fp, u_out, stats):
         ud = a if nominal is None else np.asarray(nominal(x, a), float)
         res = flt(x, ud)
         u_out[:] = res.u
@@ -379,7 +379,7 @@ class OSQPFilter:
         if n_b:
             self._l[self.n_c:] = -self.u_max
             self._u[self.n_c:] = self.u_max
-        settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polish=True,
+        settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
                         warm_starting=True, max_iter=20000)
         self._prob = osqp.OSQP()
         self._prob.setup(sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern,
@@ -399,8 +399,10 @@ class OSQPFilter:
         l2 = np.concatenate([self._l, np.zeros(n_s)])
         u2 = np.concatenate([self._u, np.full(n_s, np.inf)])
         self._prob2 = osqp.OSQP()
+        # the least-violation problem is nearly an LP: looser tolerances, more iterations
+        settings2 = dict(settings, eps_abs=1e-7, eps_rel=1e-7, max_iter=100000)
         self._prob2.setup(p2, np.concatenate([np.zeros(n_u), np.ones(n_s)]), self._a2_pattern,
-                          l2, u2, **settings)
+                          l2, u2, **settings2)
         self._l2, self._u2 = l2, u2
         self.n_solves = 0
         self.n_infeasible = 0
@@ -447,12 +449,17 @@ class OSQPFilter:
         l = self._l.copy()
         l[: self.n_c] = -a
         self._prob.update(q=-ud, l=l, u=self._u, Ax=self._csc_values(self._a_pattern, dense))
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         if res.info.status_val == self._solved and res.x is not None and np.all(np.isfinite(res.x)):
             u = np.asarray(res.x, dtype=np.float64)
             return FilterResult(u, FilterStatus.INTERVENED, float(np.linalg.norm(u - ud)),
                                 float(np.min(a + bmat @ u)))
         # infeasible (or not solved): least-violating input
+        if not np.any(bmat):  # no input changes any condition: all violate equally
+            u = ud.copy() if self.u_max is None else np.clip(ud, -self.u_max, self.u_max)
+            self.n_infeasible += 1
+            return FilterResult(u, FilterStatus.INFEASIBLE, float(np.linalg.norm(u - ud)),
+                                float(np.min(a + bmat @ u)))
         dense2 = np.zeros(self._a2_pattern.shape)
         dense2[: self.n_c, :n_u] = bmat
         dense2[: self.n_c, n_u:] = np.eye(self.n_c)
@@ -463,7 +470,7 @@ class OSQPFilter:
         l2[: self.n_c] = -a
         q2 = np.concatenate([-2e-6 * ud, np.ones(self.n_c)])
         self._prob2.update(q=q2, l=l2, u=self._u2, Ax=self._csc_values(self._a2_pattern, dense2))
-        res2 = self._prob2.solve()
+        res2 = self._prob2.solve(raise_error=False)
         if res2.info.status_val == self._solved and np.all(np.isfinite(res2.x)):
             u = np.asarray(res2.x[:n_u], dtype=np.float64)
             self.n_infeasible += 1

@@ -74,7 +74,7 @@ class ArmParams:
     """
 
     m: float = 0.5
-    l: float = 1.0  # noqa: E741
+    l: float = 1.0
     lc: float = 0.5
     J: float = 0.167
     g: float = 9.81
@@ -149,7 +149,7 @@ def _accel(x, tau1, tau2, p, out):
 
 
 @njit
-def slow(x, z, u, p, out):  # noqa: ARG001
+def slow(x, z, u, p, out):
     b, ki = p[_B], p[_KI]
     _accel(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], p, out)
 
@@ -169,7 +169,7 @@ def z_eq(x, u, p, out):
 
 
 @njit
-def reduced_affine(x, p, f0, G):  # noqa: N803
+def reduced_affine(x, p, f0, G):
     bf = p[_B] + p[_KI] * p[_KW] / p[_R]
     _accel(x, -bf * x[2], -bf * x[3], p, f0)
     m11, m12, m22 = mass_matrix(x[1], p)
@@ -188,7 +188,7 @@ def reduced_affine(x, p, f0, G):  # noqa: N803
 @njit_inline
 def end_effector(q1, q2, p):
     """:math:`p(q)` in metres."""
-    l = p[_L]  # noqa: E741
+    l = p[_L]
     return l * (math.sin(q1) + math.sin(q1 + q2)), -l * (math.cos(q1) + math.cos(q1 + q2))
 
 
@@ -215,7 +215,7 @@ def constraint_values(x, p, out):
 @njit
 def constraints_q(q1, q2, p, val, grad, hess):
     """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
-    l = p[_L]  # noqa: E741
+    l = p[_L]
     s1, c1 = math.sin(q1), math.cos(q1)
     s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
     px, py = l * (s1 + s12), -l * (c1 + c12)
@@ -281,7 +281,7 @@ def barrier(x, p, grad):
     ``soft_min(hocbf_values(x))``, which the tests check.
     """
     q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
-    gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]  # noqa: E741
+    gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]
     m = math.inf
     s = 0.0
     g0 = 0.0
@@ -335,7 +335,7 @@ def barrier(x, p, grad):
 
 
 @njit
-def slow_jac_z(x, p, B):  # noqa: N803
+def slow_jac_z(x, p, B):
     m11, m12, m22 = mass_matrix(x[1], p)
     k = p[_KI] / (m11 * m22 - m12 * m12)
     B[0, 0] = 0.0
@@ -349,12 +349,17 @@ def slow_jac_z(x, p, B):  # noqa: N803
 
 
 @njit
-def switch_function(z, x, z_ref, p):  # noqa: ARG001
+def fast_in_mode(z, x, u, p, z_ref, out):
+    fast(z, x, u, p, out)
+
+
+@njit
+def switch_function(z, x, z_ref, p):
     return 1.0
 
 
 @njit
-def project_fast(z, p):  # noqa: ARG001
+def project_fast(z, p):
     pass
 
 
@@ -406,6 +411,7 @@ class ArmSystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+        fast_in_mode=fast_in_mode,
     )
     default_alpha: ClassVar[float] = 10.0
     default_eta: ClassVar[float] = 0.1
@@ -422,7 +428,7 @@ class ArmSystem(SlowFastSystem):
         return self._names
 
     @property
-    def lyapunov_P(self) -> np.ndarray:  # noqa: N802
+    def lyapunov_P(self) -> np.ndarray:
         """:math:`U(\\tilde I) = \\tilde I^\\top P \\tilde I` with :math:`P = I/2`."""
         return 0.5 * np.eye(2)
 

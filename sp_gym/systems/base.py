@@ -52,6 +52,9 @@ class SystemKernels:
         switch_function: ``switch_function(z, x, z_ref, p) -> float``: positive while the
             dynamics stay in the smooth mode of ``z_ref``; a sign change inside a sub-step marks a
             kink (e.g. of a projected flow), which the integrator locates and restarts at.
+        fast_in_mode: ``fast_in_mode(z, x, u, p, z_ref, out)``: :math:`g` continued smoothly in
+            the mode of ``z_ref`` (no switching); used while locating a kink. Equal to ``fast``
+            for systems without modes.
     """
 
     slow: Callable[..., Any]
@@ -64,6 +67,7 @@ class SystemKernels:
     project_fast: Callable[..., Any]
     slow_jac_z: Callable[..., Any]
     switch_function: Callable[..., Any]
+    fast_in_mode: Callable[..., Any]
 
 
 def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:

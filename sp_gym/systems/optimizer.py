@@ -87,7 +87,7 @@ def constraint_residual(u, x, p):
 
 
 @njit
-def slow(x, z, u, p, out):  # noqa: ARG001
+def slow(x, z, u, p, out):
     out[0] = z[0]
 
 
@@ -124,7 +124,7 @@ def z_eq(x, u, p, out):
 
 
 @njit
-def reduced_affine(x, p, f0, G):  # noqa: ARG001, N803
+def reduced_affine(x, p, f0, G):
     f0[0] = 0.0
     G[0, 0] = 1.0
 
@@ -151,9 +151,19 @@ def barrier(x, p, grad):
 
 
 @njit
-def slow_jac_z(x, p, B):  # noqa: ARG001, N803
+def slow_jac_z(x, p, B):
     B[0, 0] = 1.0
     B[0, 1] = 0.0
+
+
+@njit
+def fast_in_mode(z, x, u, p, z_ref, out):
+    """:math:`g` in the smooth mode of ``z_ref``: active (``lambda' = -c``) if its multiplier is
+    positive, else inactive (``lambda' = 0``)."""
+    h, hp = barrier_scalar(x[0], p)
+    c = hp * z[0] + p[_GAMMA] * h - p[_ETA]
+    out[0] = -2.0 * (z[0] - u[0]) + z[1] * hp
+    out[1] = -c if z_ref[1] > 0.0 else 0.0
 
 
 @njit
@@ -170,9 +180,8 @@ def switch_function(z, x, z_ref, p):
 
 
 @njit
-def project_fast(z, p):  # noqa: ARG001
-    if z[1] < 0.0:
-        z[1] = 0.0
+def project_fast(z, p):
+    z[1] = max(z[1], 0.0)
 
 
 class PlantOptimizerSystem(SlowFastSystem):
@@ -190,6 +199,7 @@ class PlantOptimizerSystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+        fast_in_mode=fast_in_mode,
     )
     default_alpha: ClassVar[float] = 2.0
     default_eta: ClassVar[float] = 0.1
@@ -198,7 +208,7 @@ class PlantOptimizerSystem(SlowFastSystem):
         super().__init__(params if params is not None else PlantParams())
 
     @property
-    def lyapunov_P(self) -> np.ndarray:  # noqa: N802
+    def lyapunov_P(self) -> np.ndarray:
         """:math:`U(\\tilde z) = \\tilde z^\\top P \\tilde z`, :math:`A^\\top P + P A = -I`.
 
         :math:`A = [[-2, h'], [-h', 0]]` is the active-mode boundary-layer Jacobian at

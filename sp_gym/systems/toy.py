@@ -11,8 +11,8 @@ with :math:`z^{eq}(x, u) = u + x`, reduced model :math:`\dot x = u`, safe set
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import math
+from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
@@ -39,22 +39,22 @@ class ToyParams:
 
 
 @njit
-def slow(x, z, u, p, out):  # noqa: ARG001
+def slow(x, z, u, p, out):
     out[0] = z[0] - x[0]
 
 
 @njit
-def fast(z, x, u, p, out):  # noqa: ARG001
+def fast(z, x, u, p, out):
     out[0] = u[0] + x[0] - z[0]
 
 
 @njit
-def z_eq(x, u, p, out):  # noqa: ARG001
+def z_eq(x, u, p, out):
     out[0] = u[0] + x[0]
 
 
 @njit
-def reduced_affine(x, p, f0, G):  # noqa: ARG001, N803
+def reduced_affine(x, p, f0, G):
     f0[0] = 0.0
     G[0, 0] = 1.0
 
@@ -77,22 +77,27 @@ def barrier(x, p, grad):
 
 
 @njit
-def slow_jac_z(x, p, B):  # noqa: ARG001, N803
+def slow_jac_z(x, p, B):
     B[0, 0] = 1.0
 
 
 @njit
-def switch_function(z, x, z_ref, p):  # noqa: ARG001
+def fast_in_mode(z, x, u, p, z_ref, out):
+    fast(z, x, u, p, out)
+
+
+@njit
+def switch_function(z, x, z_ref, p):
     return 1.0
 
 
 @njit
-def project_fast(z, p):  # noqa: ARG001
+def project_fast(z, p):
     pass
 
 
 @njit
-def sine_nominal(x, a, p, nom, out):  # noqa: ARG001
+def sine_nominal(x, a, p, nom, out):
     """Filter nominal: the paper's :math:`\\pi_{des}(x) = k\\sin x` (``nom = (k,)``, k = 2) plus the
     action as a residual."""
     out[0] = nom[0] * math.sin(x[0]) + a[0]
@@ -110,6 +115,7 @@ class ToySystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+        fast_in_mode=fast_in_mode,
     )
     #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.
     default_alpha: ClassVar[float] = 1.0
@@ -119,7 +125,7 @@ class ToySystem(SlowFastSystem):
         super().__init__(params if params is not None else ToyParams())
 
     @property
-    def lyapunov_P(self) -> np.ndarray:  # noqa: N802
+    def lyapunov_P(self) -> np.ndarray:
         """:math:`U(\\tilde z) = \\tilde z^\\top P \\tilde z` with :math:`P = 1/2`."""
         return np.array([[0.5]])
 

@@ -1,6 +1,10 @@
 """Safety wrappers: the reduced-order CBF filter and the per-episode safety monitor."""
 
+from sp_gym.wrappers.random_eps import RandomEps, parse_eps_dist
 from sp_gym.wrappers.safety_filter import FILTER_INFO_KEYS, CBFSafetyFilter
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS, SafetyMonitor
 
-__all__ = ["FILTER_INFO_KEYS", "MONITOR_INFO_KEYS", "CBFSafetyFilter", "SafetyMonitor"]
+__all__ = [
+    "FILTER_INFO_KEYS", "MONITOR_INFO_KEYS", "CBFSafetyFilter", "RandomEps", "SafetyMonitor",
+    "parse_eps_dist",
+]
