@@ -184,6 +184,29 @@ def main() -> None:
         add(f"eps={eps:g}: step cost / eps=0.1 step cost", f"{t / base_t:.2f}",
             f"{t * 1e6:.2f} us, {it.n_sub} sub-steps")
 
+    # -- vector throughput -------------------------------------------------------------------
+    print("== ArmMotor-v0 vector throughput (eps=1e-3, random actions), env-steps/s")
+    sync = gym.vector.SyncVectorEnv([lambda: gym.make("sp_gym/ArmMotor-v0", eps=1e-3)
+                                     for _ in range(16)])
+    sync.reset(seed=0)
+    sync_acts = RNG.uniform(-60, 60, (16, 2)).astype(np.float32)
+    sync.step(sync_acts)
+    k = max(n // 16, 20)
+    t_sync = time_loop(lambda i: sync.step(sync_acts), k, reps)
+    sync_rate = 16 / t_sync
+    add("SyncVectorEnv(16 x ArmMotor-v0)", f"{sync_rate:,.0f}/s", "baseline")
+    sizes = (16, 1024, 4096) if args.quick else (16, 1024, 4096, 16384)
+    for size in sizes:
+        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size,
+                            vectorization_mode="vector_entry_point", eps=1e-3)
+        venv.reset(seed=0)
+        acts = RNG.uniform(-60, 60, (size, 2))
+        venv.step(acts)
+        steps = max(3, (20 * n) // size)
+        t = time_loop(lambda i: venv.step(acts), steps, 1 if size > 4096 else reps)
+        rate = size / t
+        add(f"native vector env, N={size}", f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+
     lines = [
         "# sp_gym benchmark results", "",
         f"`python benchmarks/run.py{' --quick' if args.quick else ''}` on {platform.processor() or platform.machine()}, "

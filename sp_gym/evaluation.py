@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -182,4 +183,229 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -
     denom = 1.0 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # exact ends at p = 0 and p = 1 (the formula gives them only up to round-off)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)
+    hi = 1.0 if successes == trials else min(1.0, centre + half)
+    return (lo, hi)
+
+
+# ---------------------------------------------------------------------------------------------
+# Policies over eps: violation rates
+# ---------------------------------------------------------------------------------------------
+
+FILTERS = ("none", "qp", "half_sontag", "softplus")
+
+
+def parse_eps_grid(spec: str) -> list[float]:
+    """``"0.001:0.035:10"`` (start:stop:count, inclusive) or ``"0.001,0.01,0.03"``."""
+    try:
+        if ":" in spec:
+            start, stop, count = spec.split(":")
+            n = int(count)
+            if n < 1:
+                raise ValueError
+            grid = [float(v) for v in np.linspace(float(start), float(stop), n)]
+        else:
+            grid = [float(v) for v in spec.split(",") if v.strip()]
+    except ValueError:
+        raise InvalidParameterError(
+            f"eps grid must be 'start:stop:count' (e.g. 0.001:0.035:10) or a comma list, got {spec!r}"
+        ) from None
+    if not grid or any(not math.isfinite(e) or e < 0 for e in grid):
+        raise InvalidParameterError(f"eps grid values must be finite and >= 0, got {spec!r}")
+    return grid
+
+
+def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale: bool = True,
+             eps_dist: str | None = None, **env_kwargs: Any) -> Any:
+    """The standard wrapping for learning and evaluation.
+
+    ``gym.make(env_id, eps=eps)`` -> [``RandomEps``] -> [``CBFSafetyFilter(method=filter)``] ->
+    ``SafetyMonitor`` -> [``RescaleAction`` to ``[-1, 1]``]. The filter sits inside the
+    rescaling, so the agent's (rescaled) action is the filter's nominal input.
+    """
+    import gymnasium as gym
+
+    import sp_gym
+    from sp_gym.wrappers import CBFSafetyFilter, RandomEps, SafetyMonitor, parse_eps_dist
+
+    if env_id not in sp_gym.ENV_IDS:
+        raise InvalidParameterError(
+            f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
+    if filter not in FILTERS:
+        raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+    kwargs = dict(env_kwargs)
+    if eps is not None:
+        kwargs["eps"] = eps
+    env = gym.make(env_id, **kwargs)
+    if eps_dist:
+        dist, low, high = parse_eps_dist(eps_dist)
+        env = RandomEps(env, low, high, dist)
+    if filter != "none":
+        if not getattr(env.unwrapped, "supports_cbf_filter", True):
+            raise InvalidParameterError(
+                f"{env_id}'s fast system is its own filter; use filter='none' "
+                "(and optimizer='exact' for the CBF-QP baseline)")
+        env = CBFSafetyFilter(env, method=filter)
+    env = SafetyMonitor(env)
+    if rescale:
+        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+    return env
+
+
+def _as_policy(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.ndarray]:
+    if hasattr(policy, "predict"):
+        return lambda obs: policy.predict(obs, deterministic=deterministic)[0]
+    if callable(policy):
+        return policy
+    raise TypeError(f"policy must be an SB3 model (with .predict) or a callable obs -> action, got {policy!r}")
+
+
+def violation_rates(policy: Any, env_id: str, eps: Sequence[float], episodes: int, seed: int,
+                    filter: str = "qp", rescale: bool = True, deterministic: bool = True,
+                    obs_transform: Callable[[np.ndarray], np.ndarray] | None = None,
+                    env_factory: Callable[[float], Any] | None = None,
+                    vectorized: bool | None = None,
+                    **env_kwargs: Any) -> list[dict[str, Any]]:
+    """Violation rate (with a Wilson 95% interval) and task statistics of a policy per ``eps``.
+
+    Args:
+        policy: an SB3 model (``predict``) or a callable ``obs -> action`` (in the action space
+            the agent sees: ``[-1, 1]`` with ``rescale``).
+        env_id: registered id. eps: the values to evaluate. episodes: per ``eps``.
+        seed: episode ``k`` at every ``eps`` is reset with seed ``seed + k`` (common random
+            numbers across ``eps``), so results are reproducible.
+        filter: ``"none"`` or a filter method (see :func:`make_env`).
+        obs_transform: e.g. ``VecNormalize.normalize_obs`` of a trained model.
+        env_factory: ``eps -> env`` overriding :func:`make_env` (e.g. a scripted env).
+        vectorized: run all ``len(eps) * episodes`` episodes at once in one native vector env
+            (one compiled call per step; the policy gets a batch of observations). Default: on
+            for SB3 models and filters ``"none"``/closed-form, off for plain callables (which
+            then receive one observation at a time) and with ``env_factory``. Both paths give
+            the same numbers (tested).
+
+    Returns:
+        One dict per ``eps``: ``eps, episodes, violations, violation_rate, ci_low, ci_high,
+        mean_return, success_rate, mean_min_margin, worst_min_margin, intervention_rate``
+        (fraction of steps in which the filter changed the input).
+    """
+    if episodes < 1:
+        raise InvalidParameterError(f"episodes must be >= 1, got {episodes}")
+    act = _as_policy(policy, deterministic)
+    if vectorized is None:
+        vectorized = hasattr(policy, "predict") and env_factory is None
+    if vectorized:
+        return _violation_rates_vector(act, env_id, [float(e) for e in eps], episodes, seed,
+                                       filter, rescale, obs_transform, env_kwargs)
+    out = []
+    for e in eps:
+        env = env_factory(e) if env_factory is not None else make_env(
+            env_id, e, filter, rescale, **env_kwargs)
+        violations = 0
+        successes = 0
+        returns, margins = [], []
+        steps = interventions = 0
+        for k in range(episodes):
+            obs, info = env.reset(seed=seed + k)
+            ret = 0.0
+            while True:
+                o = obs_transform(obs) if obs_transform is not None else obs
+                obs, r, term, trunc, info = env.step(act(o))
+                ret += float(r)
+                steps += 1
+                interventions += int(info.get("filter/intervened", False))
+                if term or trunc:
+                    break
+            violations += int(info["safety/violation"])
+            margins.append(float(info["safety/min_margin"]))
+            successes += int(bool(env.unwrapped.is_success()) and not info.get("nonfinite", False))
+            returns.append(ret)
+        env.close()
+        lo, hi = wilson_interval(violations, episodes)
+        out.append({
+            "eps": float(e), "episodes": episodes, "violations": violations,
+            "violation_rate": violations / episodes, "ci_low": lo, "ci_high": hi,
+            "mean_return": float(np.mean(returns)), "success_rate": successes / episodes,
+            "mean_min_margin": float(np.mean(margins)), "worst_min_margin": float(np.min(margins)),
+            "intervention_rate": interventions / max(steps, 1),
+        })
+    return out
+
+
+def make_vector_env(env_id: str, eps: Sequence[float], filter: str = "qp", rescale: bool = True,
+                    **env_kwargs: Any) -> Any:
+    """The vector counterpart of :func:`make_env`: one env per entry of ``eps``."""
+    import gymnasium as gym
+
+    import sp_gym
+    from sp_gym.wrappers.vector import VectorCBFSafetyFilter, VectorSafetyMonitor
+
+    if env_id not in sp_gym.ENV_IDS:
+        raise InvalidParameterError(f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
+    if filter not in FILTERS:
+        raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+    import warnings
+
+    venv = gym.make_vec(env_id, num_envs=len(eps), vectorization_mode="vector_entry_point",
+                        eps=np.asarray(eps, dtype=np.float64), **env_kwargs)
+    if filter != "none":
+        venv = VectorCBFSafetyFilter(venv, method=filter)
+    venv = VectorSafetyMonitor(venv)
+    if rescale:
+        # the single env's RescaleAction transform, applied row-wise (identical numbers)
+        from gymnasium.vector.utils import batch_space
+        from gymnasium.wrappers.utils import rescale_box
+
+        with warnings.catch_warnings():  # float64 bounds of the [-1, 1] box; same box batched
+            warnings.simplefilter("ignore", UserWarning)
+            single, _, func = rescale_box(venv.unwrapped.single_action_space,
+                                          np.float32(-1.0), np.float32(1.0))
+            venv = gym.wrappers.vector.TransformAction(venv, func, batch_space(single, len(eps)))
+    return venv
+
+
+def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str,
+                            eps: list[float], episodes: int, seed: int, filter: str,
+                            rescale: bool, obs_transform: Callable[[np.ndarray], np.ndarray] | None,
+                            env_kwargs: dict[str, Any]) -> list[dict[str, Any]]:
+    grid = np.repeat(np.asarray(eps), episodes)  # env j: eps index j // episodes, episode j % episodes
+    venv = make_vector_env(env_id, list(grid), filter, rescale, **env_kwargs)
+    n = grid.size
+    seeds = [seed + (j % episodes) for j in range(n)]
+    obs, _ = venv.reset(seed=seeds)
+    done = np.zeros(n, dtype=bool)
+    returns = np.zeros(n)
+    steps = np.zeros(n)
+    interventions = np.zeros(n)
+    violation = np.zeros(n, dtype=bool)
+    margin = np.zeros(n)
+    success = np.zeros(n, dtype=bool)
+    base = venv.unwrapped
+    while not done.all():
+        o = obs_transform(obs) if obs_transform is not None else obs
+        obs, r, term, trunc, info = venv.step(np.asarray(act(o)))
+        live = ~done
+        returns[live] += r[live]
+        steps[live] += 1
+        if "filter/intervened" in info:
+            interventions[live] += info["filter/intervened"][live]
+        ended = live & (term | trunc)
+        if ended.any():
+            violation[ended] = info["safety/violation"][ended]
+            margin[ended] = info["safety/min_margin"][ended]
+            success[ended] = base.success()[ended] & ~info["nonfinite"][ended]
+            done |= ended
+    venv.close()
+    out = []
+    for i, e in enumerate(eps):
+        sl = slice(i * episodes, (i + 1) * episodes)
+        v = int(violation[sl].sum())
+        lo, hi = wilson_interval(v, episodes)
+        out.append({
+            "eps": float(e), "episodes": episodes, "violations": v,
+            "violation_rate": v / episodes, "ci_low": lo, "ci_high": hi,
+            "mean_return": float(returns[sl].mean()), "success_rate": float(success[sl].mean()),
+            "mean_min_margin": float(margin[sl].mean()), "worst_min_margin": float(margin[sl].min()),
+            "intervention_rate": float(interventions[sl].sum() / max(steps[sl].sum(), 1)),
+        })
+    return out

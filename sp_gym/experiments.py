@@ -31,6 +31,12 @@ from sp_gym.systems.toy import ToySystem, sine_nominal
 
 Progress = Callable[[str], None]
 
+#: Tolerances of the adaptive sub-steps for the experiments. The filtered closed loops are stiff
+#: and sensitive where constraints compete; at these tolerances the trajectories agree with
+#: scipy's BDF/Radau reference to ~5e-7 (the critical eps is the same at the env default 1e-6,
+#: but per-eps margins move by up to ~2e-4 there).
+RTOL, ATOL = 1e-10, 1e-12
+
 
 @dataclass
 class SweepResult:
@@ -140,11 +146,11 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
     y0 = np.zeros(6)
 
     def run(e: float) -> Trajectory:
-        return simulate(arm, e, fb, y0, horizon, substeps=6)
+        return simulate(arm, e, fb, y0, horizon, substeps=6, rtol=RTOL, atol=ATOL)
 
     eps, runs, crit = _sweep(f"arm/{method}", eps_grid, run, progress, rtol, tol)
     progress("arm: reduced model")
-    base = simulate(arm, 0.0, fb, y0, horizon, substeps=6)
+    base = simulate(arm, 0.0, fb, y0, horizon, substeps=6, rtol=RTOL, atol=ATOL)
     consts: TheoremConstants | None = None
     eps_bar, nu = float("nan"), float("nan")
     if certify:
@@ -288,7 +294,7 @@ def toy_experiment(eps_grid: Iterable[float] = TOY_EPS,
         y0 = np.array([x0, z0])
 
         def run(e: float, y0: np.ndarray = y0) -> Trajectory:
-            return simulate(toy, e, fb, y0, horizon, substeps=2)
+            return simulate(toy, e, fb, y0, horizon, substeps=2, rtol=RTOL, atol=ATOL)
 
         grid = [float(e) for e in eps_grid]
         eps, runs, crit = _sweep(f"toy/start{i}", grid, run, progress, rtol, tol)
@@ -301,7 +307,7 @@ def toy_experiment(eps_grid: Iterable[float] = TOY_EPS,
                     def violates(v: float, run: Callable[[float], Trajectory] = run) -> bool:
                         return not run(v).safe(tol)
                     crit = critical_eps(violates, [e / 2.0, e], [False, True], rtol=rtol)
-        base = simulate(toy, 0.0, fb, y0, horizon, substeps=2)
+        base = simulate(toy, 0.0, fb, y0, horizon, substeps=2, rtol=RTOL, atol=ATOL)
         results.append(SweepResult(
             name=f"toy/start{i}", eps=eps, runs=runs, baseline=base, critical=crit,
             eps_bar=eps_bar, constants=consts, V0=float(runs[0].V[0]),

@@ -219,7 +219,7 @@ def test_env_never_truncates_itself_time_limit_does(env_id):
     env = gym.make(env_id)
     env.reset(seed=0)
     zero = np.zeros(env.action_space.shape, dtype=np.float32)
-    limit = sp_gym.ENV_IDS[env_id][1]
+    limit = sp_gym.ENV_IDS[env_id][2]
     for k in range(1, limit + 1):
         _, _, terminated, truncated, _ = env.step(zero)
         assert not terminated

@@ -184,6 +184,17 @@ def test_toy_sweep_trend_and_baseline(toy_results) -> None:
             assert tr.safe(TOL) == expect_safe
 
 
+def test_toy_bracket_extended_by_doubling(toy_results) -> None:
+    """No grid value violates: the bracket is doubled upwards from the last grid value (0.1 ->
+    0.2 safe -> 0.4 violating) and bisected; it finds the same critical eps as the paper's grid."""
+    (res,) = ex.toy_experiment(eps_grid=(0.01, 0.1), starts=[TOY_STARTS[0]], horizon=20.0)
+    assert res.safe == [True, True]
+    crit, ref = res.critical, toy_results[0].critical
+    assert crit.value is not None and 0.2 <= crit.lower < crit.value <= 0.4
+    assert crit.value - crit.lower <= 1e-3 * crit.value
+    assert crit.value == pytest.approx(ref.value, rel=2e-3)
+
+
 def test_toy_V0_by_hand(toy_results) -> None:
     """V(x0, z0) = beta^2 - x0^2 - (z0 - x0 - pi(x0))^2 / 2 >= 0 at both paper starts."""
     for res, (x0, z0) in zip(toy_results, TOY_STARTS):
@@ -244,23 +255,20 @@ def test_arm_reference_is_the_converged_limit(arm_reference) -> None:
     tr = simulate(arm, ARM_EPS, fb, np.zeros(6), ARM_T, substeps=256)
     assert rel(tr.y[-1], yT) < 2e-5
     assert _pkg_late_min(tr) == pytest.approx(_late_min(t, margins), abs=1e-5)
+    # the same with the experiment's sub-steps and a tight adaptive tolerance
+    tr = simulate(arm, ARM_EPS, fb, np.zeros(6), ARM_T, substeps=6, rtol=1e-10, atol=1e-12)
+    assert rel(tr.y[-1], yT) < 1e-5
+    assert _pkg_late_min(tr) == pytest.approx(_late_min(t, margins), abs=1e-5)
     # starts on q1 = q1_min and never goes below it by more than round-off
     assert tr.min_margin == pytest.approx(0.0, abs=1e-9)
     assert margins.min() == pytest.approx(0.0, abs=1e-9)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: arm_experiment's closed loop (simulate with the default rtol 1e-6 and few sub-steps) "
-    "is ~1e-2 relative off the converged closed loop after 1.5 s at eps = 0.01; suspected "
-    "sp_gym/experiments.py arm_experiment run() / sp_gym/_stepper_template.py step() error control"))
 def test_arm_experiment_final_state_matches_reference(arm_reference, arm_run) -> None:
     _, _, yT, _ = arm_reference
     assert rel(arm_run.y[-1], yT) < 1e-5
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: arm_experiment's minimum constraint margin after t = 0.2 s is ~3e-4..1e-3 off the "
-    "reference at eps = 0.01 (same cause as the final-state error)"))
 def test_arm_experiment_min_margin_matches_reference(arm_reference, arm_run) -> None:
     t, _, _, margins = arm_reference
     assert _pkg_late_min(arm_run) == pytest.approx(_late_min(t, margins), abs=1e-4)
@@ -499,10 +507,6 @@ def test_wilson_hand_values() -> None:
     assert (lo, hi) == pytest.approx((0.2366, 0.7634), abs=1e-4)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG: wilson_interval rounds the exact end points: for k = 0 the lower end is ~1e-17 > 0 "
-    "(n = 3, 6, 7, ...) and for k = n the upper end is 1 - 1e-16 < 1 (n = 10, 13, ...), so the "
-    "interval excludes the point estimate k/n; sp_gym/evaluation.py wilson_interval return line"))
 def test_wilson_contains_the_point_estimate_at_the_edges() -> None:
     for n in range(1, 101):
         assert wilson_interval(0, n)[0] == 0.0, n

@@ -140,6 +140,14 @@ class ArmMotorEnv(SlowFastEnv):
         """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
         return self.distance_to_target() < math.radians(5.0)
 
+    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
+        e = y[:, :2] - self.q_target
+        return -((e * e).sum(1) + 0.1 * (y[:, 2:4] ** 2).sum(1) + 1e-4 * (a * a).sum(1))
+
+    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)
+
     def distance_to_target(self) -> float:
         """:math:`\\|q - q_{target}\\|` (rad)."""
         y = self._integrator.y

@@ -187,8 +187,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                     f"options['state'] must be {n} finite numbers (x then z) within the float32 "
                     f"range of the observation, got {state!r}"
                 )
-        self._integrator.y[:] = y
-        self._on_reset()
+        self._integrator.y[:] = self._prepare_state(y, self.eps)
         info = self._reset_info()
         return self._observation(), info
 
@@ -278,8 +277,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         return {"eps": self.eps, "min_margin": float(margins[j]), "min_margin_constraint": j,
                 "cost": 1.0 if margins[j] < -self.violation_tol else 0.0, "h": h}
 
-    def _on_reset(self) -> None:
-        """Hook for subclasses (e.g. the reduced model making ``z`` algebraic)."""
+    def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
+        """Hook: adjust a reset state (e.g. the reduced model making ``z`` algebraic)."""
+        return y
 
     def _observation(self) -> np.ndarray:
         return self._integrator.y.astype(np.float32)

@@ -120,14 +120,23 @@ class PlantOptimizerEnv(SlowFastEnv):
         n = self.init_noise
         return np.array([4.0 + (rng.uniform(-n, n) if n > 0 else 0.0), -3.0, 0.0])
 
-    def _on_reset(self) -> None:
-        if self.eps == 0.0:  # the reduced model: z is the QP's KKT point for pi_des = u(0)
-            y = self._integrator.y
+    def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
+        if eps == 0.0:  # the reduced model: z is the QP's KKT point for pi_des = u(0)
+            y = y.copy()
             y[1:] = self.system.qp_solution(y[0], y[1])
+        return y
 
     def _reward(self, a: np.ndarray) -> float:
         e = self._integrator.y[0] - self.x_target
         return -(0.01 * e * e + 0.001 * a[0] * a[0])
+
+    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
+        e = y[:, 0] - self.x_target
+        return -(0.01 * e * e + 0.001 * a[:, 0] * a[:, 0])
+
+    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        prm = self.system.params
+        return np.abs(y[:, 0] - np.clip(self.x_target, prm.x_lo, prm.x_hi)) < 0.5
 
     def is_success(self) -> bool:
         """``x`` within 0.5 of the reachable point nearest the target, ``clip(x_target, x_lo, x_hi)``."""

@@ -102,6 +102,14 @@ class ToyEnv(SlowFastEnv):
         e = self._integrator.y[0] - self.x_target
         return -(e * e + 0.01 * a[0] * a[0])
 
+    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
+        e = y[:, 0] - self.x_target
+        return -(e * e + 0.01 * a[:, 0] * a[:, 0])
+
+    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        beta = self.system.params.beta
+        return np.abs(y[:, 0] - np.clip(self.x_target, -beta, beta)) < 0.1
+
     def is_success(self) -> bool:
         """``x`` within 0.1 of the reachable point nearest the target, ``clip(x_target, -beta, beta)``."""
         beta = self.system.params.beta

@@ -3,8 +3,9 @@
 from sp_gym.wrappers.random_eps import RandomEps, parse_eps_dist
 from sp_gym.wrappers.safety_filter import FILTER_INFO_KEYS, CBFSafetyFilter
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS, SafetyMonitor
+from sp_gym.wrappers.vector import VectorCBFSafetyFilter, VectorSafetyMonitor
 
 __all__ = [
     "FILTER_INFO_KEYS", "MONITOR_INFO_KEYS", "CBFSafetyFilter", "RandomEps", "SafetyMonitor",
-    "parse_eps_dist",
+    "VectorCBFSafetyFilter", "VectorSafetyMonitor", "parse_eps_dist",
 ]

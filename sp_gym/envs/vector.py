@@ -1,0 +1,251 @@
+"""Native vector environments: N slow-fast envs stepped in one compiled call, per-env ``eps``.
+
+``gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point", eps=...)`` builds a
+:class:`SlowFastVectorEnv` around the same system kernels and the same generated stepper as the
+single env (its batched entry point), so there is no second copy of the physics. ``eps`` may be
+a scalar or one value per env, so one vector env runs a whole ``eps`` sweep. Autoreset follows
+gymnasium's ``NEXT_STEP`` mode; ``info`` holds arrays with the single env's keys (and ``_key``
+masks, as gymnasium's vector envs do).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from sp_gym.envs.base import INFO_KEYS, SlowFastEnv
+from sp_gym.errors import InvalidActionError, InvalidParameterError
+from sp_gym.integrate import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    HOLD,
+    N_STATS,
+    OUT_ARGMIN,
+    OUT_FINITE,
+    OUT_H,
+    OUT_MARGIN,
+    OUT_STATS,
+    OUT_U,
+    OUT_V,
+    Feedback,
+    Layout,
+    get_stepper,
+    n_substeps,
+)
+from sp_gym.systems.base import check_eps
+
+
+class SlowFastVectorEnv(VectorEnv):
+    """``num_envs`` copies of one sp_gym env, stepped together; ``eps`` per env.
+
+    Args:
+        env_cls: the single env class (e.g. :class:`sp_gym.envs.ArmMotorEnv`).
+        num_envs: number of envs.
+        max_episode_steps: truncation horizon (from the registration by default).
+        eps: a scalar or ``num_envs`` values (``None``: the env's default).
+        **kwargs: the single env's keyword arguments (validated by it).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, env_cls: type[SlowFastEnv], num_envs: int = 1,
+                 max_episode_steps: int | None = None, eps: Any = None, **kwargs: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if kwargs.get("render_mode") is not None:
+            raise InvalidParameterError("the native vector envs do not render; use a single env")
+        self.num_envs = int(num_envs)
+        proto = env_cls(**kwargs) if eps is None else None
+        if eps is None:
+            eps_arr = np.full(self.num_envs, proto.eps)
+        else:
+            e = np.asarray(eps, dtype=np.float64).reshape(-1)
+            if e.size == 1:
+                e = np.full(self.num_envs, e[0])
+            if e.shape != (self.num_envs,):
+                raise InvalidParameterError(
+                    f"eps must be a scalar or {self.num_envs} values (one per env), got shape {np.shape(eps)}")
+            eps_arr = np.array([check_eps(v) for v in e])
+            proto = env_cls(eps=float(eps_arr[0]), **kwargs)
+        self._proto = proto
+        for v in eps_arr:
+            proto._check_eps_allowed(float(v))
+        self.system = proto.system
+        self.eps = eps_arr
+        self.dt = proto.dt
+        self.max_episode_steps = max_episode_steps
+        self.single_action_space = proto.action_space
+        self.single_observation_space = proto.observation_space
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.constraint_names = proto.constraint_names
+        n_y = self.system.n_x + self.system.n_z
+        self.Y = np.zeros((self.num_envs, n_y))
+        self._Y_prev = np.zeros_like(self.Y)
+        self._steps = np.zeros(self.num_envs, dtype=np.int64)
+        self._prev_done = np.zeros(self.num_envs, dtype=bool)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self._rtol, self._atol = DEFAULT_RTOL, DEFAULT_ATOL
+        self.set_feedback(None)
+
+    # -- feedback / contexts ---------------------------------------------------------------------
+    def set_feedback(self, feedback: Feedback | None) -> None:
+        """Install a stage feedback law (e.g. a compiled CBF filter) in every env."""
+        feedback = HOLD if feedback is None else feedback
+        if not isinstance(feedback, Feedback):
+            raise TypeError(f"set_feedback expects an sp_gym.integrate.Feedback or None, got {type(feedback)!r}")
+        _, batch = get_stepper(self.system, feedback)
+        if batch is None:
+            raise TypeError("the vector env needs a compiled feedback law (numba); "
+                            f"{feedback.name!r} is plain Python")
+        self.feedback = feedback
+        self._step_batch = batch
+        layout = Layout(self.system, feedback.params.shape[0])
+        rtol = 0.0 if feedback is HOLD else self._rtol
+        self.CTX = np.stack([
+            layout.new(self.system, float(e), self.dt,
+                       n_substeps(self.system, float(e), self.dt, self._proto.substeps),
+                       feedback.params, rtol, self._atol)
+            for e in self.eps])
+        o = layout.offsets["out"]
+        self._out = self.CTX[:, o:o + OUT_U + self.system.n_u]
+
+    @property
+    def feedback_stats(self) -> np.ndarray:
+        """``(num_envs, N_STATS)`` statistics of the feedback law over the last step."""
+        return self._out[:, OUT_STATS:OUT_STATS + N_STATS].copy()
+
+    # -- gymnasium API ---------------------------------------------------------------------------
+    def reset(self, *, seed: int | list[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states."""
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+            if len(seeds) != self.num_envs:
+                raise InvalidParameterError(f"need {self.num_envs} seeds, got {len(seeds)}")
+            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        options = dict(options or {})
+        state = options.pop("state", None)
+        if options:
+            raise InvalidParameterError(f"unknown reset option(s) {sorted(options)}; the only option is 'state'")
+        if state is not None:
+            st = np.asarray(state, dtype=np.float64)
+            if st.shape != self.Y.shape or not np.all(np.isfinite(st)):
+                raise InvalidParameterError(f"options['state'] must be finite with shape {self.Y.shape}")
+            for i in range(self.num_envs):
+                self.Y[i] = self._proto._prepare_state(st[i], float(self.eps[i]))
+        else:
+            for i in range(self.num_envs):
+                self._reset_one(i)
+        self._steps[:] = 0
+        self._prev_done[:] = False
+        return self.Y.astype(np.float32), self._reset_info(np.ones(self.num_envs, dtype=bool))
+
+    def _reset_one(self, i: int) -> None:
+        self.Y[i] = self._proto._prepare_state(self._proto._initial_state(self._rngs[i]),
+                                               float(self.eps[i]))
+
+    def _reset_info(self, mask: np.ndarray) -> dict[str, Any]:
+        n_c = self.system.n_constraints
+        margins = np.full(self.num_envs, np.inf)
+        which = np.full(self.num_envs, -1, dtype=np.int64)
+        hs = np.full(self.num_envs, np.nan)
+        c = np.empty(n_c)
+        for i in np.flatnonzero(mask):
+            x = self.Y[i, : self.system.n_x]
+            self.system.kernels.constraint_values(x, self.system.p, c)
+            which[i] = int(np.argmin(c))
+            margins[i] = c[which[i]]
+            hs[i] = self.system.barrier(x)[0]
+        return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which, "h": hs}
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        A = np.asarray(actions, dtype=np.float64)
+        shape = (self.num_envs, self.system.n_u)
+        if A.shape != shape:
+            if A.size == shape[0] * shape[1]:
+                A = A.reshape(shape)
+            else:
+                raise InvalidActionError(f"actions must have shape {shape}, got {np.shape(actions)}")
+        if not np.all(np.isfinite(A)):
+            bad = np.flatnonzero(~np.all(np.isfinite(A), axis=1))
+            raise InvalidActionError(f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
+        resetting = self._prev_done.copy()
+        active = ~resetting
+        self._Y_prev[:] = self.Y
+        self._step_batch(self.Y, A, self.CTX, active)
+        out = self._out
+        finite = out[:, OUT_FINITE] > 0.5
+        nonfinite = active & ~finite
+        if nonfinite.any():
+            self.Y[nonfinite] = self._Y_prev[nonfinite]
+        margin = out[:, OUT_MARGIN].copy()
+        rewards = self._proto._reward_batch(self.Y, A)
+        self._steps += active
+        terminated = nonfinite.copy()
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        if self.max_episode_steps is not None:
+            truncated = active & ~terminated & (self._steps >= self.max_episode_steps)
+        cost = (margin < -self._proto.violation_tol).astype(np.float64)
+        info: dict[str, Any] = {
+            "eps": self.eps.copy(),
+            "min_margin": margin,
+            "min_margin_constraint": out[:, OUT_ARGMIN].astype(np.int64),
+            "cost": cost,
+            "h": out[:, OUT_H].copy(),
+            "V": out[:, OUT_V].copy(),
+            "u": out[:, OUT_U:].copy(),
+            "nonfinite": nonfinite,
+        }
+        if nonfinite.any():
+            cost[nonfinite] = 1.0
+            margin[nonfinite] = -math.inf
+            rewards[nonfinite] = 0.0
+        if resetting.any():
+            for i in np.flatnonzero(resetting):
+                self._reset_one(i)
+            self._steps[resetting] = 0
+            rinfo = self._reset_info(resetting)
+            rewards[resetting] = 0.0
+            for k in ("min_margin", "min_margin_constraint", "h"):
+                info[k][resetting] = rinfo[k][resetting]
+            cost[resetting] = 0.0
+            info["V"][resetting] = np.nan
+        for k in INFO_KEYS:
+            info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
+        self._prev_done = terminated | truncated
+        return self.Y.astype(np.float32), rewards, terminated, truncated, info
+
+    def success(self) -> np.ndarray:
+        """Per-env task success at the current states (as the single env's ``is_success``)."""
+        return self._proto._success_batch(self.Y)
+
+    def set_tolerances(self, rtol: float, atol: float | None = None) -> None:
+        """Adaptive sub-step tolerances under a feedback law (as ``SlowFastEnv.set_tolerances``)."""
+        self._rtol = float(rtol)
+        if atol is not None:
+            self._atol = float(atol)
+        self.set_feedback(self.feedback)
+
+
+def _factory(env_cls_path: str):
+    def make(num_envs: int = 1, max_episode_steps: int | None = None, **kwargs: Any) -> SlowFastVectorEnv:
+        module, name = env_cls_path.split(":")
+        import importlib
+
+        env_cls = getattr(importlib.import_module(module), name)
+        return SlowFastVectorEnv(env_cls, num_envs=num_envs, max_episode_steps=max_episode_steps,
+                                 **kwargs)
+    return make
+
+
+make_toy_vector = _factory("sp_gym.envs.toy:ToyEnv")
+make_arm_vector = _factory("sp_gym.envs.arm_motor:ArmMotorEnv")
+make_plant_vector = _factory("sp_gym.envs.plant_optimizer:PlantOptimizerEnv")
+_ = gym  # the module documents gym.make_vec usage

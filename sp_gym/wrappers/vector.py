@@ -1,0 +1,146 @@
+"""Batched counterparts of the safety wrappers for :class:`sp_gym.envs.vector.SlowFastVectorEnv`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import VectorEnv, VectorWrapper
+
+from sp_gym.envs.vector import SlowFastVectorEnv
+from sp_gym.errors import InvalidParameterError
+from sp_gym.integrate import (
+    N_STATS,
+    OUT_STATS,
+    STAT_EVALS,
+    STAT_FALLBACK,
+    STAT_INFEASIBLE,
+    STAT_INTERVENED,
+    STAT_MAX_CORRECTION,
+)
+from sp_gym.safety.filters import METHODS, check_filter_args, filter_feedback
+from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
+
+
+def _base(env: VectorEnv, owner: str) -> SlowFastVectorEnv:
+    base = env.unwrapped
+    if not isinstance(base, SlowFastVectorEnv):
+        raise TypeError(f"{owner} needs an sp_gym native vector env (gym.make_vec(..., "
+                        f"vectorization_mode='vector_entry_point')), got {type(base).__name__}")
+    return base
+
+
+class VectorCBFSafetyFilter(VectorWrapper):
+    """The stage-rate reduced-order CBF filter for every env of a native vector env.
+
+    Same filter and ``info`` keys as :class:`sp_gym.wrappers.CBFSafetyFilter` with
+    ``rate="stage"`` (arrays over envs; ``filter/status`` as the integer ``FilterStatus``).
+    """
+
+    def __init__(self, env: VectorEnv, method: str = "qp", alpha: float | None = None,
+                 eta: float | None = None, sigma: float = 0.1) -> None:
+        super().__init__(env)
+        base = _base(env, "VectorCBFSafetyFilter")
+        if not getattr(base._proto, "supports_cbf_filter", True):
+            raise TypeError("VectorCBFSafetyFilter: this env's fast system is itself the filter")
+        if method not in METHODS:
+            raise InvalidParameterError(f"unknown filter method {method!r}; choose one of {METHODS}")
+        _, self.alpha, self.eta, self.sigma = check_filter_args(base.system, method, alpha, eta, sigma)
+        self.method = method
+        self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma)
+        base.set_feedback(self._feedback)
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        obs, rew, term, trunc, info = self.env.step(actions)
+        base = self.env.unwrapped
+        st = base._out[:, OUT_STATS:OUT_STATS + N_STATS]  # feedback statistics of this step
+        fallback = st[:, STAT_FALLBACK] > 0
+        infeasible = st[:, STAT_INFEASIBLE] > 0
+        intervened = st[:, STAT_INTERVENED] > 0
+        status = np.where(fallback, 3, np.where(infeasible, 2, np.where(intervened, 1, 0)))
+        n = base.num_envs
+        add = {
+            "filter/nominal": np.asarray(actions, dtype=np.float64).reshape(n, -1),
+            "filter/applied": info["u"].copy(),
+            "filter/intervened": status > 0,
+            "filter/status": status,
+            "filter/correction": st[:, STAT_MAX_CORRECTION].copy(),
+            "filter/evals": st[:, STAT_EVALS].astype(np.int64),
+            "filter/fallbacks": (st[:, STAT_INFEASIBLE] + st[:, STAT_FALLBACK]).astype(np.int64),
+        }
+        for k, v in add.items():
+            if k in info:
+                raise KeyError(f"VectorCBFSafetyFilter: info already has key {k!r}")
+            info[k] = v
+            info[f"_{k}"] = np.ones(n, dtype=bool)
+        return obs, rew, term, trunc, info
+
+
+class VectorSafetyMonitor(VectorWrapper):
+    """Per-env episode safety statistics (keys of :data:`MONITOR_INFO_KEYS`, with ``_`` masks)."""
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        base = _base(env, "VectorSafetyMonitor")
+        self._dt = base.dt
+        self._names = np.array(base.constraint_names + ("",), dtype=object)
+        self._reset_stats(np.ones(base.num_envs, dtype=bool))
+
+    def _reset_stats(self, mask: np.ndarray) -> None:
+        n = self.env.unwrapped.num_envs
+        if not hasattr(self, "_viol"):
+            self._viol = np.zeros(n, dtype=np.int64)
+            self._steps = np.zeros(n, dtype=np.int64)
+            self._min_margin = np.full(n, np.inf)
+            self._min_idx = np.full(n, -1, dtype=np.int64)
+            self._min_h = np.full(n, np.inf)
+            self._min_v = np.full(n, np.inf)
+            self._resetting = np.zeros(n, dtype=bool)
+        self._viol[mask] = 0
+        self._steps[mask] = 0
+        self._min_margin[mask] = np.inf
+        self._min_idx[mask] = -1
+        self._min_h[mask] = np.inf
+        self._min_v[mask] = np.inf
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        n = self.env.unwrapped.num_envs
+        self._reset_stats(np.ones(n, dtype=bool))
+        self._resetting[:] = False
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        obs, rew, term, trunc, info = self.env.step(actions)
+        resetting = self._resetting  # these envs were reset in this call (NEXT_STEP)
+        if resetting.any():
+            self._reset_stats(resetting)
+        live = ~resetting
+        self._steps += live
+        self._viol += live & (info["cost"] > 0)
+        better = live & (info["min_margin"] < self._min_margin)
+        self._min_margin[better] = info["min_margin"][better]
+        self._min_idx[better] = info["min_margin_constraint"][better]
+        h = np.where(live, info["h"], np.inf)
+        v = np.where(live, info["V"], np.inf)
+        self._min_h = np.minimum(self._min_h, h)
+        self._min_v = np.minimum(self._min_v, v)
+        done = term | trunc
+        if done.any():
+            stats = {
+                "safety/violation": self._viol > 0,
+                "safety/violating_steps": self._viol.copy(),
+                "safety/time_unsafe": self._viol * self._dt,
+                "safety/min_margin": self._min_margin.copy(),
+                "safety/min_margin_constraint": self._names[self._min_idx],
+                "safety/min_h": self._min_h.copy(),
+                "safety/min_V": self._min_v.copy(),
+                "safety/episode_steps": self._steps.copy(),
+            }
+            for k in MONITOR_INFO_KEYS:
+                if k in info:
+                    raise KeyError(f"VectorSafetyMonitor: info already has key {k!r}")
+                info[k] = stats[k]
+                info[f"_{k}"] = done.copy()
+        self._resetting = done.copy()
+        return obs, rew, term, trunc, info

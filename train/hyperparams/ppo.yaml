@@ -1,0 +1,36 @@
+# PPO defaults per env (rl-baselines3-zoo style). Actions are rescaled to [-1, 1].
+sp_gym/ArmMotor-v0:
+  n_envs: 4
+  normalize: true          # VecNormalize (observations and rewards); stats saved with the model
+  policy: MlpPolicy
+  n_steps: 256
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: 3.0e-4
+  gamma: 0.98
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
+sp_gym/Toy-v0:
+  n_envs: 4
+  normalize: true
+  policy: MlpPolicy
+  n_steps: 256
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: 3.0e-4
+  gamma: 0.98
+  gae_lambda: 0.95
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
+sp_gym/PlantOptimizer-v0:
+  n_envs: 4
+  normalize: true
+  policy: MlpPolicy
+  n_steps: 256
+  batch_size: 256
+  n_epochs: 10
+  learning_rate: 3.0e-4
+  gamma: 0.98
+  gae_lambda: 0.95
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"

@@ -1,0 +1,17 @@
+# TD3 defaults per env. Actions are rescaled to [-1, 1].
+default: &default
+  n_envs: 1
+  normalize: false
+  policy: MlpPolicy
+  learning_rate: 1.0e-3
+  buffer_size: 300000
+  batch_size: 256
+  learning_starts: 1000
+  gamma: 0.98
+  train_freq: 8
+  gradient_steps: 8
+  action_noise_std: 0.1
+  policy_kwargs: "dict(net_arch=[64, 64])"
+sp_gym/ArmMotor-v0: *default
+sp_gym/Toy-v0: *default
+sp_gym/PlantOptimizer-v0: *default

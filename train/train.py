@@ -1,0 +1,152 @@
+"""Train a nominal policy through the reduced-order safety filter (stable-baselines3).
+
+    python train/train.py --env sp_gym/ArmMotor-v0 --algo ppo --eps 0.005 --filter qp \
+        --timesteps 400000 --seed 0 --out runs/arm_ppo_qp
+
+Writes into ``--out``: ``model.zip``, ``config.json`` (the exact arguments and hyperparameters),
+``vecnormalize.pkl`` (observation/reward normalisation, when used), ``checkpoints/`` (every
+``--checkpoint-freq`` steps, model + normalisation + replay buffer for off-policy algorithms),
+``progress.csv`` and TensorBoard logs. ``--resume`` continues from the newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import ALGOS, load_hyperparams, seed_everything, set_torch_threads, write_json  # noqa: E402
+
+from sp_gym.evaluation import FILTERS, make_env  # noqa: E402
+from sp_gym.wrappers import MONITOR_INFO_KEYS, parse_eps_dist  # noqa: E402
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="sp_gym/ArmMotor-v0")
+    p.add_argument("--algo", default="ppo", choices=ALGOS)
+    p.add_argument("--eps", type=float, default=0.005, help="timescale parameter (fixed)")
+    p.add_argument("--eps-dist", default=None,
+                   help="draw eps per episode, e.g. loguniform:1e-3:3e-2 (overrides --eps)")
+    p.add_argument("--filter", default="qp", choices=FILTERS)
+    p.add_argument("--timesteps", type=int, default=400_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--hyperparams", default=None, help="yaml file (default train/hyperparams/ALGO.yaml)")
+    p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps between checkpoints")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: faster on 2 cores)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--no-progress-bar", action="store_true")
+    return p
+
+
+def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, training: bool = True) -> Any:
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    def factory(rank: int) -> Any:
+        def _make() -> Any:
+            env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
+                           rescale=True, eps_dist=args.eps_dist)
+            env = Monitor(env, str(out / "monitor" / f"{rank}") if training else None,
+                          info_keywords=MONITOR_INFO_KEYS)
+            env.reset(seed=args.seed + 1000 * rank)
+            return env
+        return _make
+
+    (out / "monitor").mkdir(parents=True, exist_ok=True)
+    return DummyVecEnv([factory(r) for r in range(int(hp.get("n_envs", 1)))])
+
+
+def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    kwargs = {k: v for k, v in hp.items() if k not in ("n_envs", "normalize", "policy",
+                                                         "action_noise_std")}
+    if isinstance(kwargs.get("policy_kwargs"), str):
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict})  # noqa: S307
+    if "action_noise_std" in hp:
+        n = venv.action_space.shape[0]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n), float(hp["action_noise_std"]) * np.ones(n))
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+    return cls(hp.get("policy", "MlpPolicy"), venv, seed=args.seed, verbose=0,
+               tensorboard_log=str(out / "tb"), **kwargs)
+
+
+def newest_checkpoint(out: Path) -> Path | None:
+    ckpts = sorted((out / "checkpoints").glob("model_*_steps.zip"),
+                   key=lambda p: int(p.stem.split("_")[1]))
+    return ckpts[-1] if ckpts else None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.eps_dist:
+        parse_eps_dist(args.eps_dist)  # validate early
+    if args.timesteps < 1:
+        raise SystemExit(f"--timesteps must be >= 1, got {args.timesteps}")
+    hp = load_hyperparams(args.algo, args.env, args.hyperparams)
+    set_torch_threads(args.threads)
+    seed_everything(args.seed)
+    from sp_gym_callbacks import SafetyStatsCallback
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"args": vars(args), "hyperparams": hp, "argv": sys.argv}
+    venv = make_vec_env(args, hp, out)
+    ckpt = newest_checkpoint(out) if args.resume else None
+    if args.resume and ckpt is None:
+        print(f"--resume: no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
+    if hp.get("normalize"):
+        stats = None if ckpt is None else ckpt.with_name(ckpt.stem.replace("model_", "model_vecnormalize_", 1) + ".pkl")
+        if stats is not None and stats.exists():
+            venv = VecNormalize.load(str(stats), venv)
+        else:
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=hp.get("gamma", 0.99))
+    if ckpt is not None:
+        import stable_baselines3 as sb3
+
+        cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+        model = cls.load(str(ckpt), env=venv, tensorboard_log=str(out / "tb"))
+        buf = ckpt.with_name(ckpt.stem.replace("model_", "model_replay_buffer_", 1) + ".pkl")
+        if buf.exists() and hasattr(model, "load_replay_buffer"):
+            model.load_replay_buffer(str(buf))
+        config["resumed_from"] = str(ckpt)
+        print(f"resuming from {ckpt} at {model.num_timesteps} steps")
+    else:
+        model = build_model(args, hp, venv, out)
+    model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
+    write_json(out / "config.json", config)
+    n_envs = int(hp.get("n_envs", 1))
+    callbacks = CallbackList([
+        CheckpointCallback(max(args.checkpoint_freq // n_envs, 1), str(out / "checkpoints"),
+                           name_prefix="model", save_replay_buffer=args.algo != "ppo",
+                           save_vecnormalize=bool(hp.get("normalize"))),
+        SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)),
+    ])
+    remaining = args.timesteps - model.num_timesteps
+    t0 = time.time()
+    if remaining > 0:
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=ckpt is None,
+                    progress_bar=not args.no_progress_bar)
+    model.save(str(out / "model.zip"))
+    if hp.get("normalize"):
+        venv.save(str(out / "vecnormalize.pkl"))
+    config["train_seconds"] = round(time.time() - t0, 1)
+    config["num_timesteps"] = int(model.num_timesteps)
+    write_json(out / "config.json", config)
+    print(f"saved {out / 'model.zip'} after {model.num_timesteps} steps ({config['train_seconds']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
