@@ -294,6 +294,9 @@ def violation_rates(policy: Any, env_id: str, eps: Sequence[float], episodes: in
     act = _as_policy(policy, deterministic)
     if vectorized is None:
         vectorized = hasattr(policy, "predict") and env_factory is None
+    if vectorized and env_factory is not None:
+        raise InvalidParameterError(
+            "env_factory builds single envs; pass vectorized=False with it (or drop env_factory)")
     if vectorized:
         return _violation_rates_vector(act, env_id, [float(e) for e in eps], episodes, seed,
                                        filter, rescale, obs_transform, env_kwargs)

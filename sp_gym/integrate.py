@@ -202,6 +202,8 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
 OUT_MARGIN, OUT_ARGMIN, OUT_FINITE, OUT_H, OUT_V, OUT_STATS = 0, 1, 2, 3, 4, 5
 OUT_U = OUT_STATS + N_STATS
 _HEADER = 20
+#: Header slot of the context holding the adaptive sub-step carried between steps.
+ADAPT_H_LAST = 18
 
 
 class Layout:
@@ -234,7 +236,7 @@ class Layout:
         ctx = np.zeros(self.size)
         o = self.offsets
         ctx[0], ctx[1], ctx[2] = eps, dt, n_sub
-        ctx[16], ctx[17], ctx[18] = rtol, atol, 0.0
+        ctx[16], ctx[17], ctx[ADAPT_H_LAST] = rtol, atol, 0.0
         ctx[3:16] = [o["coef"], o["diag"], o["p"], self.n_p, o["fp"], self.n_fp, o["out"],
                      o["work"], o["bmat"], o["cval"], o["lyap"], system.n_constraints, self.w]
         diag = np.ascontiguousarray(system.fast_diag, dtype=np.float64)
@@ -310,6 +312,11 @@ class Integrator:
         self.out = self.ctx[o:o + OUT_U + self.system.n_u]
         self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]
         self.u = self.out[OUT_U:]
+
+    def reset_adaptation(self) -> None:
+        """Forget the adaptive sub-step carried over from earlier steps (call at episode start,
+        so that an episode never depends on the previous one)."""
+        self.ctx[ADAPT_H_LAST] = 0.0
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()

@@ -67,8 +67,10 @@ def _n_constraints(env) -> int:
 
 def test_registry_lists_the_envs():
     assert set(ENV_IDS) == {"sp_gym/Toy-v0", "sp_gym/ArmMotor-v0", "sp_gym/PlantOptimizer-v0"}
-    for env_id, (_entry, steps) in sp_gym.ENV_IDS.items():
-        assert gym.spec(env_id).max_episode_steps == steps
+    for env_id, (entry, vector_entry, steps) in sp_gym.ENV_IDS.items():
+        spec = gym.spec(env_id)
+        assert spec.max_episode_steps == steps
+        assert spec.entry_point == entry and spec.vector_entry_point == vector_entry
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

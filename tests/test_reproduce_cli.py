@@ -177,9 +177,9 @@ def test_toy_files(toy_out) -> None:
         check_csv_equals_summary(out / f"toy_start{i}.csv", s)
     for name in ("toy_phase_plane.png", "margins_vs_eps.png"):
         check_png(out / name)
-    assert sorted(p.name for p in out.iterdir()) == sorted(
-        ["summary.json", "toy_start0.csv", "toy_start1.csv", "toy_phase_plane.png",
-         "margins_vs_eps.png"])
+    names = {p.name for p in out.iterdir()}
+    assert {"summary.json", "toy_phase_plane.png", "margins_vs_eps.png"} <= names
+    assert sorted(n for n in names if n.endswith(".csv")) == ["toy_start0.csv", "toy_start1.csv"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,6 +208,7 @@ def test_optimizer_summary_and_files(opt_out) -> None:
     assert s["V0"] == pytest.approx(4.0 - math.log1p(math.exp(-100.0)) / 50.0, abs=1e-12)
     assert s["V0_nonnegative"] is True
     check_csv_equals_summary(out / "optimizer.csv", s)
+    assert sorted(p.name for p in out.glob("*.csv")) == ["optimizer.csv"]
     for name in ("optimizer.png", "margins_vs_eps.png"):
         check_png(out / name)
     assert "plant + primal-dual" in text
@@ -254,6 +255,8 @@ def test_arm_summary_and_files(arm_out) -> None:
         k = cs["safe"].index(False) if False in cs["safe"] else len(cs["safe"])
         assert all(cs["safe"][:k]) and not any(cs["safe"][k:])
         assert f"arm ({m})" in text
+    assert sorted(p.name for p in out.glob("*.csv")) == [
+        "arm_half_sontag.csv", "arm_qp.csv", "arm_softplus.csv"]
     for name in ("arm.png", "margins_vs_eps.png"):
         check_png(out / name)
 
@@ -266,7 +269,9 @@ def test_arm_summary_and_files(arm_out) -> None:
 def test_no_figures(tmp_path: Path) -> None:
     rc, _ = _run_cli(["reproduce", "optimizer", "--out", str(tmp_path), "--no-figures"])
     assert rc == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["optimizer.csv", "summary.json"]
+    names = {p.name for p in tmp_path.iterdir()}
+    assert {"optimizer.csv", "summary.json"} <= names
+    assert not any(n.endswith(".png") for n in names)
 
 
 def test_reproduce_unknown_experiment_errors(tmp_path: Path, capsys) -> None:

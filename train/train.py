@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    config = {"args": vars(args), "hyperparams": hp, "argv": sys.argv}
+    config = {"args": vars(args), "hyperparams": hp,
+              "argv": list(argv) if argv is not None else sys.argv[1:]}
     venv = make_vec_env(args, hp, out)
     ckpt = newest_checkpoint(out) if args.resume else None
     if args.resume and ckpt is None:

@@ -83,6 +83,7 @@ class ArmMotorEnv(SlowFastEnv):
     | ``substeps``    | ``6``          | ETDRK4 sub-steps per control period                    |
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
     | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
+    | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
     | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
     | ``render_mode`` | ``None``       | ``"human"`` or ``"rgb_array"``                         |
     | ``params``      | ``ArmParams()``| all physical/barrier parameters at once                |
@@ -105,6 +106,7 @@ class ArmMotorEnv(SlowFastEnv):
         substeps: int = 6,
         q_target: Any = (math.pi, 0.0),
         init_noise: float = 0.01,
+        reward_weights: Any = (0.5, 1e-3),
         violation_tol: float = 1e-6,
         render_mode: str | None = None,
         params: ArmParams | None = None,
@@ -120,6 +122,13 @@ class ArmMotorEnv(SlowFastEnv):
         if self.q_target.shape != (2,) or not np.all(np.isfinite(self.q_target)):
             raise InvalidParameterError(f"q_target must be two finite angles (rad), got {q_target!r}")
         self.init_noise = check_finite_positive("init_noise", init_noise, allow_zero=True)
+        try:
+            w_w, w_a = (float(v) for v in reward_weights)
+        except (TypeError, ValueError):
+            raise InvalidParameterError(
+                f"reward_weights must be two numbers (velocity, effort), got {reward_weights!r}") from None
+        self.w_omega = check_finite_positive("reward_weights[0]", w_w, allow_zero=True)
+        self.w_action = check_finite_positive("reward_weights[1]", w_a, allow_zero=True)
         self.action_space = spaces.Box(-60.0, 60.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
@@ -133,8 +142,8 @@ class ArmMotorEnv(SlowFastEnv):
     def _reward(self, a: np.ndarray) -> float:
         y = self._integrator.y
         e1, e2 = y[0] - self.q_target[0], y[1] - self.q_target[1]
-        return -(e1 * e1 + e2 * e2 + 0.1 * (y[2] * y[2] + y[3] * y[3])
-                 + 1e-4 * (a[0] * a[0] + a[1] * a[1]))
+        return -(e1 * e1 + e2 * e2 + self.w_omega * (y[2] * y[2] + y[3] * y[3])
+                 + self.w_action * (a[0] * a[0] + a[1] * a[1]))
 
     def is_success(self) -> bool:
         """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
@@ -143,7 +152,8 @@ class ArmMotorEnv(SlowFastEnv):
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
         e = y[:, :2] - self.q_target
-        return -((e * e).sum(1) + 0.1 * (y[:, 2:4] ** 2).sum(1) + 1e-4 * (a * a).sum(1))
+        return -((e * e).sum(1) + self.w_omega * (y[:, 2:4] ** 2).sum(1)
+                 + self.w_action * (a * a).sum(1))
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)

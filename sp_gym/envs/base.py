@@ -188,6 +188,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                     f"range of the observation, got {state!r}"
                 )
         self._integrator.y[:] = self._prepare_state(y, self.eps)
+        self._integrator.reset_adaptation()
         info = self._reset_info()
         return self._observation(), info
 

@@ -20,8 +20,9 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sp_gym.envs.base import INFO_KEYS, SlowFastEnv
-from sp_gym.errors import InvalidActionError, InvalidParameterError
+from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
+    ADAPT_H_LAST,
     DEFAULT_ATOL,
     DEFAULT_RTOL,
     HOLD,
@@ -133,7 +134,8 @@ class SlowFastVectorEnv(VectorEnv):
         options = dict(options or {})
         state = options.pop("state", None)
         if options:
-            raise InvalidParameterError(f"unknown reset option(s) {sorted(options)}; the only option is 'state'")
+            raise UnknownArgumentError(
+                f"SlowFastVectorEnv.reset got unknown option(s) {sorted(options)}; the only option is 'state'")
         if state is not None:
             st = np.asarray(state, dtype=np.float64)
             if st.shape != self.Y.shape or not np.all(np.isfinite(st)):
@@ -143,13 +145,18 @@ class SlowFastVectorEnv(VectorEnv):
         else:
             for i in range(self.num_envs):
                 self._reset_one(i)
+        self.CTX[:, ADAPT_H_LAST] = 0.0
         self._steps[:] = 0
         self._prev_done[:] = False
-        return self.Y.astype(np.float32), self._reset_info(np.ones(self.num_envs, dtype=bool))
+        info = self._reset_info(np.ones(self.num_envs, dtype=bool))
+        for k in list(info):
+            info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
+        return self.Y.astype(np.float32), info
 
     def _reset_one(self, i: int) -> None:
         self.Y[i] = self._proto._prepare_state(self._proto._initial_state(self._rngs[i]),
                                                float(self.eps[i]))
+        self.CTX[i, ADAPT_H_LAST] = 0.0
 
     def _reset_info(self, mask: np.ndarray) -> dict[str, Any]:
         n_c = self.system.n_constraints
@@ -163,16 +170,19 @@ class SlowFastVectorEnv(VectorEnv):
             which[i] = int(np.argmin(c))
             margins[i] = c[which[i]]
             hs[i] = self.system.barrier(x)[0]
-        return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which, "h": hs}
+        cost = (margins < -self._proto.violation_tol).astype(np.float64)
+        return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which,
+                "cost": cost, "h": hs}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         A = np.asarray(actions, dtype=np.float64)
         shape = (self.num_envs, self.system.n_u)
         if A.shape != shape:
-            if A.size == shape[0] * shape[1]:
+            if self.system.n_u == 1 and A.shape == (self.num_envs,):
                 A = A.reshape(shape)
             else:
-                raise InvalidActionError(f"actions must have shape {shape}, got {np.shape(actions)}")
+                raise InvalidActionError(
+                    f"actions must have shape {shape} (num_envs, action dim), got {np.shape(actions)}")
         if not np.all(np.isfinite(A)):
             bad = np.flatnonzero(~np.all(np.isfinite(A), axis=1))
             raise InvalidActionError(f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
@@ -190,8 +200,8 @@ class SlowFastVectorEnv(VectorEnv):
         self._steps += active
         terminated = nonfinite.copy()
         truncated = np.zeros(self.num_envs, dtype=bool)
-        if self.max_episode_steps is not None:
-            truncated = active & ~terminated & (self._steps >= self.max_episode_steps)
+        if self.max_episode_steps is not None:  # as TimeLimit: also when terminated
+            truncated = active & (self._steps >= self.max_episode_steps)
         cost = (margin < -self._proto.violation_tol).astype(np.float64)
         info: dict[str, Any] = {
             "eps": self.eps.copy(),
@@ -203,10 +213,13 @@ class SlowFastVectorEnv(VectorEnv):
             "u": out[:, OUT_U:].copy(),
             "nonfinite": nonfinite,
         }
-        if nonfinite.any():
+        if nonfinite.any():  # as the single env: the last finite state, no barrier values
             cost[nonfinite] = 1.0
             margin[nonfinite] = -math.inf
             rewards[nonfinite] = 0.0
+            info["min_margin_constraint"][nonfinite] = -1
+            info["h"][nonfinite] = np.nan
+            info["V"][nonfinite] = np.nan
         if resetting.any():
             for i in np.flatnonzero(resetting):
                 self._reset_one(i)

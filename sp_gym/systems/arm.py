@@ -45,6 +45,7 @@ from sp_gym._jit import njit, njit_inline
 from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.barriers import hocbf_lift, soft_min_update
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
+from sp_gym.systems.common import always_smooth, no_projection
 
 DEG = math.pi / 180.0
 
@@ -169,20 +170,28 @@ def z_eq(x, u, p, out):
 
 
 @njit
+def slow_jac_z(x, p, B):
+    m11, m12, m22 = mass_matrix(x[1], p)
+    k = p[_KI] / (m11 * m22 - m12 * m12)
+    B[0, 0] = 0.0
+    B[0, 1] = 0.0
+    B[1, 0] = 0.0
+    B[1, 1] = 0.0
+    B[2, 0] = k * m22
+    B[2, 1] = -k * m12
+    B[3, 0] = -k * m12
+    B[3, 1] = k * m11
+
+
+@njit
 def reduced_affine(x, p, f0, G):
     bf = p[_B] + p[_KI] * p[_KW] / p[_R]
     _accel(x, -bf * x[2], -bf * x[3], p, f0)
-    m11, m12, m22 = mass_matrix(x[1], p)
-    det = m11 * m22 - m12 * m12
-    k = p[_KI] / p[_R] / det
-    G[0, 0] = 0.0
-    G[0, 1] = 0.0
-    G[1, 0] = 0.0
-    G[1, 1] = 0.0
-    G[2, 0] = k * m22
-    G[2, 1] = -k * m12
-    G[3, 0] = -k * m12
-    G[3, 1] = k * m11
+    # G = (df/dI) dI_eq/dV = B R^-1
+    slow_jac_z(x, p, G)
+    for i in range(4):
+        G[i, 0] /= p[_R]
+        G[i, 1] /= p[_R]
 
 
 @njit_inline
@@ -335,32 +344,8 @@ def barrier(x, p, grad):
 
 
 @njit
-def slow_jac_z(x, p, B):
-    m11, m12, m22 = mass_matrix(x[1], p)
-    k = p[_KI] / (m11 * m22 - m12 * m12)
-    B[0, 0] = 0.0
-    B[0, 1] = 0.0
-    B[1, 0] = 0.0
-    B[1, 1] = 0.0
-    B[2, 0] = k * m22
-    B[2, 1] = -k * m12
-    B[3, 0] = -k * m12
-    B[3, 1] = k * m11
-
-
-@njit
 def fast_in_mode(z, x, u, p, z_ref, out):
     fast(z, x, u, p, out)
-
-
-@njit
-def switch_function(z, x, z_ref, p):
-    return 1.0
-
-
-@njit
-def project_fast(z, p):
-    pass
 
 
 @njit
@@ -410,7 +395,7 @@ class ArmSystem(SlowFastSystem):
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+        project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
         fast_in_mode=fast_in_mode,
     )
     default_alpha: ClassVar[float] = 10.0

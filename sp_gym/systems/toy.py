@@ -19,6 +19,7 @@ import numpy as np
 
 from sp_gym._jit import njit
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
+from sp_gym.systems.common import always_smooth, no_projection
 
 
 @dataclass(frozen=True)
@@ -87,16 +88,6 @@ def fast_in_mode(z, x, u, p, z_ref, out):
 
 
 @njit
-def switch_function(z, x, z_ref, p):
-    return 1.0
-
-
-@njit
-def project_fast(z, p):
-    pass
-
-
-@njit
 def sine_nominal(x, a, p, nom, out):
     """Filter nominal: the paper's :math:`\\pi_{des}(x) = k\\sin x` (``nom = (k,)``, k = 2) plus the
     action as a residual."""
@@ -114,7 +105,7 @@ class ToySystem(SlowFastSystem):
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
+        project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
         fast_in_mode=fast_in_mode,
     )
     #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.

@@ -24,7 +24,16 @@ def parse_eps_dist(spec: str) -> tuple[str, float, float]:
         low, high = float(parts[1]), float(parts[2])
     except ValueError:
         raise InvalidParameterError(f"eps distribution bounds must be numbers, got {spec!r}") from None
+    check_eps_range(parts[0], low, high)
     return parts[0], low, high
+
+
+def check_eps_range(dist: str, low: float, high: float) -> None:
+    """Raise unless ``0 <= low < high`` (``0 < low`` for ``loguniform``), all finite."""
+    if not (math.isfinite(low) and math.isfinite(high) and 0.0 <= low < high) or (
+            dist == "loguniform" and low <= 0.0):
+        raise InvalidParameterError(
+            f"need 0 <= low < high (0 < low for loguniform), got low={low!r}, high={high!r}")
 
 
 class RandomEps(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
@@ -56,10 +65,8 @@ class RandomEps(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         if dist not in DISTRIBUTIONS:
             raise InvalidParameterError(f"dist must be one of {DISTRIBUTIONS}, got {dist!r}")
         low, high = float(low), float(high)
-        if not (math.isfinite(low) and math.isfinite(high) and 0.0 <= low < high) or (
-                dist == "loguniform" and low <= 0.0):
-            raise InvalidParameterError(
-                f"need 0 <= low < high (0 < low for loguniform), got low={low!r}, high={high!r}")
+        check_eps_range(dist, low, high)
+        env.unwrapped._check_eps_allowed(low)  # e.g. the exact-QP plant admits only eps = 0
         self.low, self.high, self.dist = low, high, dist
         self._rng = np.random.default_rng()
 

@@ -123,8 +123,8 @@ class VectorSafetyMonitor(VectorWrapper):
         self._min_idx[better] = info["min_margin_constraint"][better]
         h = np.where(live, info["h"], np.inf)
         v = np.where(live, info["V"], np.inf)
-        self._min_h = np.minimum(self._min_h, h)
-        self._min_v = np.minimum(self._min_v, v)
+        self._min_h = np.fmin(self._min_h, h)  # fmin skips NaN (non-finite steps), as the
+        self._min_v = np.fmin(self._min_v, v)  # single monitor's comparisons do
         done = term | trunc
         if done.any():
             stats = {

@@ -7,7 +7,7 @@ sp_gym/ArmMotor-v0:
   batch_size: 256
   n_epochs: 10
   learning_rate: 3.0e-4
-  gamma: 0.98
+  gamma: 0.99
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.0
