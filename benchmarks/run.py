@@ -129,8 +129,8 @@ def main() -> None:
     # the same stepper with fixed sub-steps (no adaptation): isolates the filter's own cost
     arm = ArmSystem()
     fb = filter_feedback(arm, "qp")
-    it_f = Integrator(arm, 1e-3, 0.01, 4, fb, rtol=0.0)
-    it_h = Integrator(arm, 1e-3, 0.01, 4)
+    it_f = Integrator(arm, 1e-3, 0.01, 6, fb, rtol=0.0)
+    it_h = Integrator(arm, 1e-3, 0.01, 6)
     for it in (it_f, it_h):
         it.step(arm_acts[0])
 
@@ -143,7 +143,7 @@ def main() -> None:
 
     t_f = time_loop(step_it(it_f), n, reps)
     t_h = time_loop(step_it(it_h), n, reps)
-    add("integrator only, qp at every stage / hold, fixed 4 sub-steps", f"{t_f / t_h:.2f}",
+    add("integrator only, qp at every stage / hold, fixed 6 sub-steps", f"{t_f / t_h:.2f}",
         f"{t_f * 1e6:.2f} vs {t_h * 1e6:.2f} us")
 
     # -- per-call filter cost --------------------------------------------------------------------
@@ -177,7 +177,7 @@ def main() -> None:
     print("== ArmMotor-v0 step cost vs eps (integrator only, hold, random actions)")
     base_t = None
     for eps in (1e-1, 1e-2, 1e-3, 1e-4):
-        it = Integrator(arm, eps, 0.01, 4)
+        it = Integrator(arm, eps, 0.01, 6)
         it.step(arm_acts[0])
         t = time_loop(step_it(it), n, reps)
         base_t = base_t or t
