@@ -325,3 +325,29 @@ def toy_constants(n_grid: int = 20001) -> TheoremConstants:
     xs = np.linspace(-beta, beta, n_grid)[:, None]
     return estimate_constants(toy, lambda x: flt(x, [2.0 * math.sin(x[0])]).u, xs, 1.0, 0.1,
                               bounds=boundary_layer_bounds(toy), exact=True)
+
+
+def warm_up(names: Iterable[str]) -> None:
+    """Compile (or load from the on-disk cache) the kernels the named experiments use.
+
+    ``sp-gym reproduce`` runs this in a second process on a cold machine, so that compilation of
+    one experiment overlaps the simulation of another on the second core.
+    """
+    for name in names:
+        if name == "arm":
+            arm = ArmSystem()
+            fb = filter_feedback(arm, "half_sontag", nominal=pd_nominal,
+                                 nominal_params=(10.0, 4.0, math.pi, 0.0))
+            simulate(arm, 1e-3, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
+            simulate(arm, 0.0, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
+            CBFFilter(arm, "half_sontag")(np.zeros(4), np.zeros(2))
+            arm.barrier(np.zeros(4))
+            arm.reduced(np.zeros(4), np.zeros(2))
+        elif name == "optimizer":
+            plant = PlantOptimizerSystem()
+            y0 = np.array([4.0, -3.0, 0.0])
+            simulate(plant, 0.05, HOLD, y0, 0.02, substeps=2, action=np.array([-3.0]))
+            simulate(plant, 0.0, HOLD, y0, 0.02, substeps=2, action=np.array([-3.0]))
+        elif name == "toy":
+            simulate(ToySystem(), 0.1, toy_feedback(), np.zeros(2), 0.02, substeps=2,
+                     rtol=RTOL, atol=ATOL)

@@ -98,6 +98,14 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
     out.mkdir(parents=True, exist_ok=True)
     counts = {"toy": 2 * (len(ex.TOY_EPS) + 12), "arm": 3 * (len(ex.ARM_EPS) + 12) + 2,
               "optimizer": len(ex.OPTIMIZER_EPS) + 12}
+    warm = None
+    if len(names) > 1:
+        # compile the later experiments' kernels in a second process (overlaps on 2 cores;
+        # a no-op when they are already in the on-disk cache)
+        import multiprocessing as mp
+
+        warm = mp.get_context("spawn").Process(target=ex.warm_up, args=(names[1:],), daemon=True)
+        warm.start()
     bar = _Progress(sum(counts[n] for n in names))
     summary: dict[str, Any] = {}
     results: dict[str, Any] = {}
@@ -119,6 +127,8 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
             }
             for i, r in enumerate(toy):
                 _write_csv(r, out / f"toy_start{i}.csv")
+        if warm is not None:
+            warm.join()
         if "arm" in names:
             arm = ex.arm_experiment(progress=bar)
             results["arm"] = arm
