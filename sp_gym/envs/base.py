@@ -34,6 +34,14 @@ INFO_KEYS: tuple[str, ...] = (
 )
 
 
+def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, float]:
+    """``(min_j hbar_j(x), argmin j, h(x))`` at one state (the reset ``info``)."""
+    margins = np.empty(system.n_constraints)
+    system.kernels.constraint_values(x, system.p, margins)
+    j = int(np.argmin(margins))
+    return float(margins[j]), j, system.barrier(x)[0]
+
+
 def check_substeps(substeps: Any) -> int:
     """Validate a sub-step count: an integer ``>= 1``."""
     if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
@@ -270,13 +278,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         return a
 
     def _reset_info(self) -> dict[str, Any]:
-        x = self._integrator.x
-        margins = np.empty(self.system.n_constraints)
-        self.system.kernels.constraint_values(x, self.system.p, margins)
-        j = int(np.argmin(margins))
-        h, _ = self.system.barrier(x)
-        return {"eps": self.eps, "min_margin": float(margins[j]), "min_margin_constraint": j,
-                "cost": 1.0 if margins[j] < -self.violation_tol else 0.0, "h": h}
+        margin, j, h = state_safety(self.system, self._integrator.x)
+        return {"eps": self.eps, "min_margin": margin, "min_margin_constraint": j,
+                "cost": 1.0 if margin < -self.violation_tol else 0.0, "h": h}
 
     def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         """Hook: adjust a reset state (e.g. the reduced model making ``z`` algebraic)."""

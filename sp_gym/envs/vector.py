@@ -19,7 +19,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from sp_gym.envs.base import INFO_KEYS, SlowFastEnv
+from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
     ADAPT_H_LAST,
@@ -159,17 +159,11 @@ class SlowFastVectorEnv(VectorEnv):
         self.CTX[i, ADAPT_H_LAST] = 0.0
 
     def _reset_info(self, mask: np.ndarray) -> dict[str, Any]:
-        n_c = self.system.n_constraints
         margins = np.full(self.num_envs, np.inf)
         which = np.full(self.num_envs, -1, dtype=np.int64)
         hs = np.full(self.num_envs, np.nan)
-        c = np.empty(n_c)
         for i in np.flatnonzero(mask):
-            x = self.Y[i, : self.system.n_x]
-            self.system.kernels.constraint_values(x, self.system.p, c)
-            which[i] = int(np.argmin(c))
-            margins[i] = c[which[i]]
-            hs[i] = self.system.barrier(x)[0]
+            margins[i], which[i], hs[i] = state_safety(self.system, self.Y[i, : self.system.n_x])
         cost = (margins < -self._proto.violation_tol).astype(np.float64)
         return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which,
                 "cost": cost, "h": hs}
