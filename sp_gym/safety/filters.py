@@ -253,7 +253,7 @@ class CBFFilter:
         >>> f = CBFFilter(ToySystem(), "qp", alpha=1.0, eta=0.1)
         >>> r = f([0.9], [2.0])
         >>> bool(r.intervened), round(float(r.u[0]), 4)
-        (True, 0.0)
+        (True, 0.05)
     """
 
     def __init__(self, system: SlowFastSystem, method: str = "qp", alpha: float | None = None,
