@@ -11,9 +11,7 @@ sp_gym/ArmMotor-v0:
   gae_lambda: 0.95
   clip_range: 0.2
   ent_coef: 0.0
-  use_sde: true            # state-dependent exploration: smooth exploratory actions
-  sde_sample_freq: 4
-  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-2.0)"
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
 sp_gym/Toy-v0:
   n_envs: 4
   normalize: true
