@@ -36,7 +36,35 @@ for _id, (_entry, _vec_entry, _steps) in ENV_IDS.items():
         register(id=_id, entry_point=_entry, vector_entry_point=_vec_entry,
                  max_episode_steps=_steps)
 
+#: The public API, imported on first access (``import sp_gym`` stays light: no numba/osqp until
+#: something is used).
+_LAZY = {
+    "ArmSystem": "sp_gym.systems", "ToySystem": "sp_gym.systems",
+    "PlantOptimizerSystem": "sp_gym.systems", "ArmParams": "sp_gym.systems",
+    "ToyParams": "sp_gym.systems", "PlantParams": "sp_gym.systems",
+    "CBFFilter": "sp_gym.safety.filters", "OSQPFilter": "sp_gym.safety.filters",
+    "FilterStatus": "sp_gym.safety.filters", "filter_feedback": "sp_gym.safety.filters",
+    "Feedback": "sp_gym.integrate", "Integrator": "sp_gym.integrate",
+    "CBFSafetyFilter": "sp_gym.wrappers", "SafetyMonitor": "sp_gym.wrappers",
+    "RandomEps": "sp_gym.wrappers", "VectorCBFSafetyFilter": "sp_gym.wrappers",
+    "VectorSafetyMonitor": "sp_gym.wrappers",
+    "make_env": "sp_gym.evaluation", "make_vector_env": "sp_gym.evaluation",
+    "violation_rates": "sp_gym.evaluation", "simulate": "sp_gym.evaluation",
+    "critical_eps": "sp_gym.evaluation",
+}
+
+
+def __getattr__(name: str) -> object:
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'sp_gym' has no attribute {name!r}")
+
+
 __all__ = [
     "ENV_IDS", "InvalidActionError", "InvalidParameterError", "SPGymError", "SolverError",
-    "UnknownArgumentError", "__version__",
+    "UnknownArgumentError", "__version__", *_LAZY,
 ]
