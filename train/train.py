@@ -53,8 +53,9 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, traini
         def _make() -> Any:
             env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
                            rescale=True, eps_dist=args.eps_dist)
+            # on --resume, append to the episode logs instead of truncating them
             env = Monitor(env, str(out / "monitor" / f"{rank}") if training else None,
-                          info_keywords=MONITOR_INFO_KEYS)
+                          info_keywords=MONITOR_INFO_KEYS, override_existing=not args.resume)
             env.reset(seed=args.seed + 1000 * rank)
             return env
         return _make
