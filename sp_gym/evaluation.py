@@ -216,6 +216,16 @@ def parse_eps_grid(spec: str) -> list[float]:
     return grid
 
 
+def _check_env_and_filter(env_id: str, filter: str) -> None:
+    import sp_gym
+
+    if env_id not in sp_gym.ENV_IDS:
+        raise InvalidParameterError(
+            f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
+    if filter not in FILTERS:
+        raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+
+
 def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale: bool = True,
              eps_dist: str | None = None, **env_kwargs: Any) -> Any:
     """The standard wrapping for learning and evaluation.
@@ -226,14 +236,9 @@ def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale:
     """
     import gymnasium as gym
 
-    import sp_gym
     from sp_gym.wrappers import CBFSafetyFilter, RandomEps, SafetyMonitor, parse_eps_dist
 
-    if env_id not in sp_gym.ENV_IDS:
-        raise InvalidParameterError(
-            f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
-    if filter not in FILTERS:
-        raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+    _check_env_and_filter(env_id, filter)
     kwargs = dict(env_kwargs)
     if eps is not None:
         kwargs["eps"] = eps
@@ -340,13 +345,9 @@ def make_vector_env(env_id: str, eps: Sequence[float], filter: str = "qp", resca
     """The vector counterpart of :func:`make_env`: one env per entry of ``eps``."""
     import gymnasium as gym
 
-    import sp_gym
     from sp_gym.wrappers.vector import VectorCBFSafetyFilter, VectorSafetyMonitor
 
-    if env_id not in sp_gym.ENV_IDS:
-        raise InvalidParameterError(f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
-    if filter not in FILTERS:
-        raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+    _check_env_and_filter(env_id, filter)
     import warnings
 
     venv = gym.make_vec(env_id, num_envs=len(eps), vectorization_mode="vector_entry_point",

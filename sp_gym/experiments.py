@@ -141,8 +141,7 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
     """
     arm = ArmSystem()
     target = (math.pi, 0.0)
-    fb = filter_feedback(arm, method, sigma=sigma, nominal=pd_nominal,
-                         nominal_params=(kp, kd, *target))
+    fb = arm_feedback(method, sigma, kp, kd)
     y0 = np.zeros(6)
 
     def run(e: float) -> Trajectory:
@@ -167,6 +166,13 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
                     constants_exact=False, n_samples=n_samples, seed=seed),
         constraint_names=arm.constraint_names,
         extra={"final_distance_to_target": dist}, tol=tol)
+
+
+def arm_feedback(method: str = "half_sontag", sigma: float = 0.1, kp: float = 10.0,
+                 kd: float = 4.0):
+    """The arm's closed loop at every stage: the paper's PD nominal through the filter."""
+    return filter_feedback(ArmSystem(), method, sigma=sigma, nominal=pd_nominal,
+                           nominal_params=(kp, kd, math.pi, 0.0))
 
 
 def arm_policy(method: str, sigma: float, kp: float, kd: float) -> Callable[[np.ndarray], np.ndarray]:
@@ -336,8 +342,7 @@ def warm_up(names: Iterable[str]) -> None:
     for name in names:
         if name == "arm":
             arm = ArmSystem()
-            fb = filter_feedback(arm, "half_sontag", nominal=pd_nominal,
-                                 nominal_params=(10.0, 4.0, math.pi, 0.0))
+            fb = arm_feedback()
             simulate(arm, 1e-3, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
             simulate(arm, 0.0, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
             CBFFilter(arm, "half_sontag")(np.zeros(4), np.zeros(2))

@@ -24,6 +24,13 @@ def _plt() -> Any:
     return plt
 
 
+def _save(fig: Any, path: Path, dpi: int) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    _plt().close(fig)
+    return path
+
+
 def _colours(n: int, cmap: str) -> list[Any]:
     plt = _plt()
     cm = plt.get_cmap(cmap)
@@ -67,10 +74,7 @@ def toy_phase_plane(results: list[SweepResult], path: Path) -> Path:
     ax.set_ylabel("z")
     ax.set_title("Toy: composite CBF V (V=0 black), trajectories (dashed = unsafe)")
     ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 120)
 
 
 def arm_figures(res: SweepResult, path: Path) -> Path:
@@ -108,10 +112,7 @@ def arm_figures(res: SweepResult, path: Path) -> Path:
     axes[2].set_title("joint space (red: unsafe)")
     fig.suptitle(f"Arm with joint motors, PD + {res.params['method']} filter on the reduced model "
                  "(dash-dotted red: violation)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 110)
 
 
 def optimizer_figure(res: SweepResult, path: Path) -> Path:
@@ -129,10 +130,7 @@ def optimizer_figure(res: SweepResult, path: Path) -> Path:
     ax.set_title(f"Plant + primal-dual flow, eps in [{res.eps[0]:g}, {res.eps[-1]:g}] "
                  "(dash-dotted: unsafe)")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 120)
 
 
 def violation_summary(results: dict[str, SweepResult | list[SweepResult]], path: Path) -> Path:
@@ -154,7 +152,4 @@ def violation_summary(results: dict[str, SweepResult | list[SweepResult]], path:
         ax.set_xlabel("eps")
         ax.set_ylabel("min margin")
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 110)

@@ -31,6 +31,18 @@ from sp_gym.safety.filters import (
 )
 
 RATES = ("stage", "step")
+
+
+def worst_status(stats: np.ndarray) -> np.ndarray:
+    """Worst :class:`FilterStatus` over a step from feedback statistics ``(..., N_STATS)``.
+
+    ``fallback`` > ``infeasible`` > ``intervened`` > ``solved``; works on one env's statistics
+    (returns a 0-d array) and on a batch ``(num_envs, N_STATS)``.
+    """
+    return np.where(stats[..., STAT_FALLBACK] > 0, int(FilterStatus.FALLBACK),
+                    np.where(stats[..., STAT_INFEASIBLE] > 0, int(FilterStatus.INFEASIBLE),
+                             np.where(stats[..., STAT_INTERVENED] > 0,
+                                      int(FilterStatus.INTERVENED), int(FilterStatus.SOLVED))))
 #: ``info`` keys added by :class:`CBFSafetyFilter`.
 FILTER_INFO_KEYS = (
     "filter/nominal", "filter/applied", "filter/intervened", "filter/status", "filter/correction",
@@ -169,14 +181,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             st = base._integrator.stats
             evals = int(st[STAT_EVALS])
             fallbacks = int(st[STAT_INFEASIBLE] + st[STAT_FALLBACK])
-            if st[STAT_FALLBACK] > 0:
-                status = FilterStatus.FALLBACK
-            elif st[STAT_INFEASIBLE] > 0:
-                status = FilterStatus.INFEASIBLE
-            elif st[STAT_INTERVENED] > 0:
-                status = FilterStatus.INTERVENED
-            else:
-                status = FilterStatus.SOLVED
+            status = FilterStatus(int(worst_status(st)))
             intervened = status != FilterStatus.SOLVED
             applied = info["u"]
             correction = float(st[STAT_MAX_CORRECTION])

@@ -15,10 +15,10 @@ from sp_gym.integrate import (
     STAT_EVALS,
     STAT_FALLBACK,
     STAT_INFEASIBLE,
-    STAT_INTERVENED,
     STAT_MAX_CORRECTION,
 )
 from sp_gym.safety.filters import METHODS, check_filter_args, filter_feedback
+from sp_gym.wrappers.safety_filter import worst_status
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
 
 
@@ -54,10 +54,7 @@ class VectorCBFSafetyFilter(VectorWrapper):
         obs, rew, term, trunc, info = self.env.step(actions)
         base = self.env.unwrapped
         st = base._out[:, OUT_STATS:OUT_STATS + N_STATS]  # feedback statistics of this step
-        fallback = st[:, STAT_FALLBACK] > 0
-        infeasible = st[:, STAT_INFEASIBLE] > 0
-        intervened = st[:, STAT_INTERVENED] > 0
-        status = np.where(fallback, 3, np.where(infeasible, 2, np.where(intervened, 1, 0)))
+        status = worst_status(st)
         n = base.num_envs
         add = {
             "filter/nominal": np.asarray(actions, dtype=np.float64).reshape(n, -1),
