@@ -223,6 +223,45 @@ def test_arm_ppo_with_random_eps(arm_run: dict[str, Any]) -> None:
     assert all(r["episodes"] == 2 and 0 <= r["violations"] <= 2 for r in rows)
 
 
+def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Path) -> None:
+    from sp_gym.wrappers import SafetyPenalty
+
+    hp_set = {**PPO_HP, "env_kwargs": {"target_bonus": 0.5, "bonus_width": 0.2},
+              "intervention_penalty": 0.25, "violation_penalty": 3.0}
+    hp = tmp_path / "hp.yaml"
+    hp.write_text(yaml.safe_dump({ARM: hp_set}))
+    out = tmp_path / "run"
+    rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "qp", "--eps", "0.005",
+                                 "--timesteps", "100", "--seed", "0", "--out", str(out),
+                                 "--hyperparams", str(hp), *FAST])
+    assert rc == 0
+    assert read_config(out)["hyperparams"] == hp_set
+    for env in model.get_env().venv.envs:
+        assert env.unwrapped.target_bonus == 0.5 and env.unwrapped.bonus_width == 0.2
+        penalty = _find_wrapper(env, SafetyPenalty)
+        assert penalty is not None and (penalty.intervention, penalty.violation) == (0.25, 3.0)
+    # unfiltered training charges violations only (there is no filter to intervene)
+    rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "none", "--eps", "0.005",
+                                 "--timesteps", "100", "--seed", "0", "--out", str(tmp_path / "r2"),
+                                 "--hyperparams", str(hp), *FAST])
+    penalty = _find_wrapper(model.get_env().venv.envs[0], SafetyPenalty)
+    assert rc == 0 and (penalty.intervention, penalty.violation) == (0.0, 3.0)
+    # evaluation rebuilds the env with the run's env_kwargs (the reward it reports is the task's)
+    rows = evaluate_script.main(["--model", str(out), "--eps-grid", "0.005", "--episodes", "1",
+                                 "--no-plot"])
+    assert rows == 0
+    ev = (out / "eval.csv").read_text().splitlines()
+    assert len(ev) == 3  # header + qp + none
+
+
+def _find_wrapper(env: Any, cls: type) -> Any:
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, cls):
+            return env
+        env = env.env
+    return None
+
+
 def _has_random_eps(env: Any) -> bool:
     while isinstance(env, gym.Wrapper):
         if isinstance(env, RandomEps):

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import atomic_write, set_torch_threads  # noqa: E402
+from common import atomic_write, env_kwargs, set_torch_threads  # noqa: E402
 
 from sp_gym.errors import InvalidParameterError  # noqa: E402
 from sp_gym.evaluation import FILTERS, make_env, parse_eps_grid, violation_rates  # noqa: E402
@@ -56,7 +56,8 @@ def load_run(run: Path):
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
         args = config["args"]
-        dummy = DummyVecEnv([lambda: make_env(args["env"], args["eps"] or None, args["filter"])])
+        dummy = DummyVecEnv([lambda: make_env(args["env"], args["eps"] or None, args["filter"],
+                                              **env_kwargs(config["hyperparams"]))])
         vn = VecNormalize.load(str(stats), dummy)
         vn.training = False
         transform = vn.normalize_obs
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for f in filters:
         for r in violation_rates(model, targs["env"], grid, args.episodes, args.seed, filter=f,
-                                 obs_transform=transform):
+                                 obs_transform=transform, **env_kwargs(config["hyperparams"])):
             rows.append({"filter": f, **r})
     out = Path(args.out) if args.out else run
     buf = io.StringIO()

@@ -20,10 +20,18 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import ALGOS, load_hyperparams, seed_everything, set_torch_threads, write_json  # noqa: E402
+from common import (  # noqa: E402
+    ALGOS,
+    NON_ALGO_KEYS,
+    env_kwargs,
+    load_hyperparams,
+    seed_everything,
+    set_torch_threads,
+    write_json,
+)
 
 from sp_gym.evaluation import FILTERS, make_env  # noqa: E402
-from sp_gym.wrappers import MONITOR_INFO_KEYS, parse_eps_dist  # noqa: E402
+from sp_gym.wrappers import MONITOR_INFO_KEYS, SafetyPenalty, parse_eps_dist  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,10 +57,15 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, traini
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if args.filter != "none" else 0.0,
+               "violation": float(hp.get("violation_penalty", 0.0))}
+
     def factory(rank: int) -> Any:
         def _make() -> Any:
             env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
-                           rescale=True, eps_dist=args.eps_dist)
+                           rescale=True, eps_dist=args.eps_dist, **env_kwargs(hp))
+            if any(penalty.values()):
+                env = SafetyPenalty(env, **penalty)
             # on --resume, append to the episode logs instead of truncating them
             env = Monitor(env, str(out / "monitor" / f"{rank}") if training else None,
                           info_keywords=MONITOR_INFO_KEYS, override_existing=not args.resume)
@@ -68,8 +81,7 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
     import stable_baselines3 as sb3
     from stable_baselines3.common.noise import NormalActionNoise
 
-    kwargs = {k: v for k, v in hp.items() if k not in ("n_envs", "normalize", "policy",
-                                                         "action_noise_std")}
+    kwargs = {k: v for k, v in hp.items() if k not in NON_ALGO_KEYS}
     if isinstance(kwargs.get("policy_kwargs"), str):
         kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict})  # noqa: S307
     if "action_noise_std" in hp:

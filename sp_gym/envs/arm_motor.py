@@ -14,6 +14,7 @@ from sp_gym.systems.arm import ArmParams, ArmSystem
 from sp_gym.systems.base import check_finite_positive, replace_params
 
 
+
 class ArmMotorEnv(SlowFastEnv):
     """A planar two-link arm in the vertical plane whose joints are driven by DC motors.
 
@@ -58,7 +59,13 @@ class ArmMotorEnv(SlowFastEnv):
 
     ## Rewards
 
-    :math:`r = -(\\|q - q_{target}\\|^2 + 0.1\\|\\omega\\|^2 + 10^{-4}\\|a\\|^2)` per step.
+    :math:`r = -(\\|q - q_{target}\\|^2 + w_\\omega\\|\\omega\\|^2 + w_a\\|a\\|^2)
+    + c\\,\\exp(-\\|q - q_{target}\\|^2 / 2\\sigma^2)` per step, with
+    :math:`(w_\\omega, w_a) =` ``reward_weights`` (default ``(0.5, 1e-3)``, :math:`a` in volts),
+    :math:`c =` ``target_bonus`` (default 2) and :math:`\\sigma =` ``bonus_width`` (default
+    :math:`10^\\circ`). The bonus makes the last few degrees worth something: with the quadratic
+    term alone, resting 10 degrees off the target costs only 0.03 per step, and PPO policies
+    learn to balance there (or to lean on the joint limit) instead of at the target.
     Safety is not in the reward: ``info["cost"]`` flags violations (safety-gymnasium
     convention) and the safety wrappers handle the rest.
 
@@ -84,6 +91,8 @@ class ArmMotorEnv(SlowFastEnv):
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
     | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
     | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
+    | ``target_bonus`` | ``2.0``       | height :math:`c` of the Gaussian bonus at the target   |
+    | ``bonus_width`` | ``10 deg``     | its width :math:`\sigma` (rad)                         |
     | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
     | ``render_mode`` | ``None``       | ``"human"`` or ``"rgb_array"``                         |
     | ``params``      | ``ArmParams()``| all physical/barrier parameters at once                |
@@ -96,7 +105,7 @@ class ArmMotorEnv(SlowFastEnv):
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version (quadratic tracking reward plus a Gaussian target bonus).
     """
 
     def __init__(
@@ -107,6 +116,8 @@ class ArmMotorEnv(SlowFastEnv):
         q_target: Any = (math.pi, 0.0),
         init_noise: float = 0.01,
         reward_weights: Any = (0.5, 1e-3),
+        target_bonus: float = 2.0,
+        bonus_width: float = math.radians(10.0),
         violation_tol: float = 1e-6,
         render_mode: str | None = None,
         params: ArmParams | None = None,
@@ -129,6 +140,9 @@ class ArmMotorEnv(SlowFastEnv):
                 f"reward_weights must be two numbers (velocity, effort), got {reward_weights!r}") from None
         self.w_omega = check_finite_positive("reward_weights[0]", w_w, allow_zero=True)
         self.w_action = check_finite_positive("reward_weights[1]", w_a, allow_zero=True)
+        self.target_bonus = check_finite_positive("target_bonus", target_bonus, allow_zero=True)
+        self.bonus_width = check_finite_positive("bonus_width", bonus_width)
+        self._inv_2sigma_sq = 1.0 / (2.0 * self.bonus_width ** 2)
         self.action_space = spaces.Box(-60.0, 60.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
@@ -142,8 +156,10 @@ class ArmMotorEnv(SlowFastEnv):
     def _reward(self, a: np.ndarray) -> float:
         y = self._integrator.y
         e1, e2 = y[0] - self.q_target[0], y[1] - self.q_target[1]
-        return -(e1 * e1 + e2 * e2 + self.w_omega * (y[2] * y[2] + y[3] * y[3])
-                 + self.w_action * (a[0] * a[0] + a[1] * a[1]))
+        e_sq = e1 * e1 + e2 * e2
+        return (self.target_bonus * math.exp(-e_sq * self._inv_2sigma_sq)
+                - (e_sq + self.w_omega * (y[2] * y[2] + y[3] * y[3])
+                   + self.w_action * (a[0] * a[0] + a[1] * a[1])))
 
     def is_success(self) -> bool:
         """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
@@ -152,8 +168,9 @@ class ArmMotorEnv(SlowFastEnv):
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
         e = y[:, :2] - self.q_target
-        return -((e * e).sum(1) + self.w_omega * (y[:, 2:4] ** 2).sum(1)
-                 + self.w_action * (a * a).sum(1))
+        e_sq = (e * e).sum(1)
+        return (self.target_bonus * np.exp(-e_sq * self._inv_2sigma_sq)
+                - (e_sq + self.w_omega * (y[:, 2:4] ** 2).sum(1) + self.w_action * (a * a).sum(1)))
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)
