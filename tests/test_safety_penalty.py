@@ -12,7 +12,6 @@ import sp_gym  # noqa: F401  (registers the envs)
 from sp_gym.errors import InvalidParameterError
 from sp_gym.wrappers import CBFSafetyFilter, SafetyMonitor, SafetyPenalty
 
-
 #: a start on the toy from which the reduced-order filter fails at large eps (see the experiments)
 TOY_START = [0.5, 2.3625]
 

@@ -14,7 +14,6 @@ from sp_gym.systems.arm import ArmParams, ArmSystem
 from sp_gym.systems.base import check_finite_positive, replace_params
 
 
-
 class ArmMotorEnv(SlowFastEnv):
     """A planar two-link arm in the vertical plane whose joints are driven by DC motors.
 
@@ -92,7 +91,7 @@ class ArmMotorEnv(SlowFastEnv):
     | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
     | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
     | ``target_bonus`` | ``2.0``       | height :math:`c` of the Gaussian bonus at the target   |
-    | ``bonus_width`` | ``10 deg``     | its width :math:`\sigma` (rad)                         |
+    | ``bonus_width`` | ``10 deg``     | its width :math:`\\sigma` (rad)                         |
     | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
     | ``render_mode`` | ``None``       | ``"human"`` or ``"rgb_array"``                         |
     | ``params``      | ``ArmParams()``| all physical/barrier parameters at once                |
