@@ -907,3 +907,11 @@ def test_exact_plant_rejects_set_eps() -> None:
     env.set_eps(0.0)  # the eps -> 0 limit itself is fine
     with pytest.raises(InvalidParameterError, match="exact"):
         RandomEps(gym.make(PLANT, optimizer="exact"), 1e-3, 1e-2).reset(seed=0)
+
+
+def test_linear_schedule_strings() -> None:
+    lr = train_script.parse_schedule("learning_rate", "lin_3.0e-4")
+    assert lr(1.0) == pytest.approx(3e-4) and lr(0.25) == pytest.approx(7.5e-5) and lr(0.0) == 0.0
+    for bad in ("exp_3e-4", "lin_fast"):
+        with pytest.raises(SystemExit, match="lin_<value>"):
+            train_script.parse_schedule("learning_rate", bad)

@@ -82,6 +82,9 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
     from stable_baselines3.common.noise import NormalActionNoise
 
     kwargs = {k: v for k, v in hp.items() if k not in NON_ALGO_KEYS}
+    for key in ("learning_rate", "clip_range"):
+        if isinstance(kwargs.get(key), str):
+            kwargs[key] = parse_schedule(key, kwargs[key])
     if isinstance(kwargs.get("policy_kwargs"), str):
         kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict})  # noqa: S307
     if "action_noise_std" in hp:
@@ -90,6 +93,21 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
     cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
     return cls(hp.get("policy", "MlpPolicy"), venv, seed=args.seed, verbose=0,
                tensorboard_log=str(out / "tb"), **kwargs)
+
+
+def parse_schedule(key: str, spec: str) -> Any:
+    """rl-baselines3-zoo's ``lin_<v>``: a value decaying linearly from ``v`` to 0 over training."""
+    if not spec.startswith("lin_"):
+        raise SystemExit(f"{key}: expected a number or 'lin_<value>', got {spec!r}")
+    try:
+        v0 = float(spec[4:])
+    except ValueError:
+        raise SystemExit(f"{key}: expected a number or 'lin_<value>', got {spec!r}") from None
+
+    def schedule(progress_remaining: float) -> float:
+        return progress_remaining * v0
+
+    return schedule
 
 
 def newest_checkpoint(out: Path) -> Path | None:
