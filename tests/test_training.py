@@ -915,3 +915,46 @@ def test_linear_schedule_strings() -> None:
     for bad in ("exp_3e-4", "lin_fast"):
         with pytest.raises(SystemExit, match="lin_<value>"):
             train_script.parse_schedule("learning_rate", bad)
+
+
+def test_periodic_evaluation_keeps_the_best_model(tmp_path: Path) -> None:
+    hp = write_hp(tmp_path / "hp.yaml", "ppo")
+    out = tmp_path / "run"
+    argv = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--timesteps", "200",
+            "--seed", "1", "--out", str(out), "--hyperparams", str(hp), "--eval-freq", "100",
+            "--eval-episodes", "1", *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        # the toy's 2000-step episodes would make each evaluation slow: cut them short
+        mp.setitem(sp_gym.ENV_IDS, TOY, sp_gym.ENV_IDS[TOY])
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        rc, model = train_inprocess(argv)
+    assert rc == 0
+    for name in ("best_model.zip", "best_vecnormalize.pkl", "best.json", "evaluations.npz"):
+        assert (out / name).is_file(), name
+    evals = np.load(out / "evaluations.npz")
+    assert list(evals["timesteps"]) == [100, 200]
+    best = json.loads((out / "best.json").read_text())
+    means = evals["results"].mean(axis=1)
+    assert best["mean_reward"] == pytest.approx(means.max())
+    assert best["timesteps"] == int(evals["timesteps"][int(np.argmax(means))])
+    # evaluate.py's default loads the best model and its own normalisation statistics
+    best_model, config, transform = evaluate_script.load_run(out, "best")
+    final_model, _, _ = evaluate_script.load_run(out, "final")
+    assert evaluate_script.run_files(out, "best")[0] == out / "best_model.zip"
+    assert config == read_config(out)
+    obs = fixed_obs(2)
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    stats = VecNormalize.load(str(out / "best_vecnormalize.pkl"), model.get_env().venv)
+    np.testing.assert_allclose(transform(obs), stats.normalize_obs(obs), rtol=1e-6)
+    # (the evaluation at step 200 runs before that rollout's update, so even a best model from
+    # the last evaluation is not the final one; both must load and act)
+    assert best_model.predict(obs, deterministic=True)[0].shape == final_model.predict(obs)[0].shape
+    with pytest.raises(InvalidParameterError, match="which"):
+        evaluate_script.load_run(out, "latest")
+
+
+def test_eval_arguments_are_validated(tmp_path: Path) -> None:
+    for bad in (["--eval-freq", "-1"], ["--eval-episodes", "0"]):
+        with pytest.raises(SystemExit, match="eval"):
+            train_script.main(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])

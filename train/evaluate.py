@@ -36,13 +36,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filters", default=None,
                    help="comma list to compare (default: the training filter and 'none')")
     p.add_argument("--out", default=None, help="output directory (default: the run directory)")
+    p.add_argument("--which", choices=("best", "final"), default="best",
+                   help="best_model.zip (kept by train.py's periodic evaluation; the default "
+                        "where it exists) or the final model.zip")
     p.add_argument("--no-plot", action="store_true")
     return p
 
 
-def load_run(run: Path):
-    """``(model, config, obs_transform)`` of a run directory."""
-    cfg_path, model_path = run / "config.json", run / "model.zip"
+def run_files(run: Path, which: str = "final") -> tuple[Path, Path]:
+    """``(model, normalisation statistics)`` paths of ``which`` model of a run directory."""
+    if which not in ("best", "final"):
+        raise InvalidParameterError(f"which must be 'best' or 'final', got {which!r}")
+    prefix = "best_" if which == "best" and (run / "best_model.zip").exists() else ""
+    return run / f"{prefix}model.zip", run / f"{prefix}vecnormalize.pkl"
+
+
+def load_run(run: Path, which: str = "final"):
+    """``(model, config, obs_transform)`` of a run directory.
+
+    ``which="best"`` loads ``best_model.zip`` with ``best_vecnormalize.pkl`` (falling back to
+    the final model where the run kept no best one), ``"final"`` ``model.zip`` with
+    ``vecnormalize.pkl``.
+    """
+    model_path, stats = run_files(run, which)
+    cfg_path = run / "config.json"
     if not cfg_path.exists() or not model_path.exists():
         raise FileNotFoundError(f"{run} is not a finished run: need config.json and model.zip")
     config = json.loads(cfg_path.read_text())
@@ -51,7 +68,6 @@ def load_run(run: Path):
     algo = config["args"]["algo"]
     model = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo].load(str(model_path), device="cpu")
     transform = None
-    stats = run / "vecnormalize.pkl"
     if config["hyperparams"].get("normalize") and stats.exists():
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -103,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         raise InvalidParameterError(f"--episodes must be >= 1, got {args.episodes}")
     run = Path(args.model)
     set_torch_threads(1)
-    model, config, transform = load_run(run)
+    model, config, transform = load_run(run, args.which)
+    print(f"evaluating {run_files(run, args.which)[0]}")
     targs = config["args"]
     filters = args.filters.split(",") if args.filters else list(dict.fromkeys([targs["filter"], "none"]))
     for f in filters:

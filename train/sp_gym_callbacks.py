@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
@@ -51,4 +55,32 @@ class SafetyStatsCallback(BaseCallback):
                   f"violation_rate={np.mean(self._violations):.3f} "
                   f"intervention_rate={np.mean(self._interventions):.3f} "
                   f"min_margin={np.min(self._margins):.4f}", flush=True)
+        return True
+
+
+class SaveBestStats(BaseCallback):
+    """``callback_on_new_best`` of SB3's ``EvalCallback``: beside the ``best_model.zip`` it
+    writes, save the evaluation env's observation normalisation (``best_vecnormalize.pkl``, the
+    statistics that best model was evaluated with) and ``best.json`` (steps, mean reward).
+    Both are written atomically (a crash never leaves a half-written file)."""
+
+    def __init__(self, out: str | Path, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.out = Path(out)
+
+    def _on_step(self) -> bool:
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        parent = self.parent  # the EvalCallback
+        assert parent is not None, "SaveBestStats must be EvalCallback's callback_on_new_best"
+        if isinstance(parent.eval_env, VecNormalize):
+            fd, tmp = tempfile.mkstemp(dir=self.out, suffix=".tmp")
+            os.close(fd)
+            parent.eval_env.save(tmp)
+            os.replace(tmp, self.out / "best_vecnormalize.pkl")
+        record = {"timesteps": int(self.num_timesteps), "mean_reward": float(parent.best_mean_reward)}
+        fd, tmp = tempfile.mkstemp(dir=self.out, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            json.dump(record, fh)
+        os.replace(tmp, self.out / "best.json")
         return True

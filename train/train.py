@@ -7,6 +7,16 @@ Writes into ``--out``: ``model.zip``, ``config.json`` (the exact arguments and h
 ``vecnormalize.pkl`` (observation/reward normalisation, when used), ``checkpoints/`` (every
 ``--checkpoint-freq`` steps, model + normalisation + replay buffer for off-policy algorithms),
 ``progress.csv`` and TensorBoard logs. ``--resume`` continues from the newest checkpoint.
+Every ``--eval-freq`` steps the deterministic policy is evaluated on ``--eval-episodes``
+episodes of a separate env (SB3's ``EvalCallback``; the shaped training reward, penalties
+included); the best one is kept as ``best_model.zip`` + ``best_vecnormalize.pkl`` (``best.json``
+says when), which ``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
+in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
+
+Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
+(keywords for ``gym.make``), ``intervention_penalty`` and ``violation_penalty``
+(:class:`sp_gym.wrappers.SafetyPenalty`, training reward only), ``action_noise_std`` (TD3), and
+``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``.
 """
 
 from __future__ import annotations
@@ -48,12 +58,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperparams", default=None, help="yaml file (default train/hyperparams/ALGO.yaml)")
     p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps between checkpoints")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: faster on 2 cores)")
+    p.add_argument("--eval-freq", type=int, default=100_000,
+                   help="env steps between evaluations of the deterministic policy (0: none); "
+                        "the best one is kept as best_model.zip")
+    p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--no-progress-bar", action="store_true")
     return p
 
 
+#: Seed offset of the evaluation env (its episodes never coincide with training's or evaluate.py's).
+EVAL_SEED_OFFSET = 500_000
+
+
 def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, training: bool = True) -> Any:
+    """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``), or with
+    ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``)."""
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -69,12 +89,12 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, traini
             # on --resume, append to the episode logs instead of truncating them
             env = Monitor(env, str(out / "monitor" / f"{rank}") if training else None,
                           info_keywords=MONITOR_INFO_KEYS, override_existing=not args.resume)
-            env.reset(seed=args.seed + 1000 * rank)
+            env.reset(seed=args.seed + 1000 * rank + (0 if training else EVAL_SEED_OFFSET))
             return env
         return _make
 
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    return DummyVecEnv([factory(r) for r in range(int(hp.get("n_envs", 1)))])
+    return DummyVecEnv([factory(r) for r in range(int(hp.get("n_envs", 1)) if training else 1)])
 
 
 def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
@@ -110,6 +130,30 @@ def parse_schedule(key: str, spec: str) -> Any:
     return schedule
 
 
+def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv: Any) -> Any:
+    """SB3's ``EvalCallback`` keeping the best deterministic policy (by the shaped training
+    reward, penalties included) as ``best_model.zip`` + ``best_vecnormalize.pkl``; ``best.json``
+    records when, and lets ``--resume`` continue the comparison."""
+    from sp_gym_callbacks import SaveBestStats
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    eval_env = make_vec_env(args, hp, out, training=False)
+    if isinstance(venv, VecNormalize):
+        # statistics are copied from the training env before every evaluation
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=venv.gamma)
+    n_envs = int(hp.get("n_envs", 1))
+    cb = EvalCallback(eval_env, callback_on_new_best=SaveBestStats(out), n_eval_episodes=args.eval_episodes,
+                      eval_freq=max(args.eval_freq // n_envs, 1), best_model_save_path=str(out),
+                      log_path=str(out), deterministic=True, verbose=0)
+    best = out / "best.json"
+    if args.resume and best.exists():
+        import json
+
+        cb.best_mean_reward = float(json.loads(best.read_text())["mean_reward"])
+    return cb
+
+
 def newest_checkpoint(out: Path) -> Path | None:
     ckpts = sorted((out / "checkpoints").glob("model_*_steps.zip"),
                    key=lambda p: int(p.stem.split("_")[1]))
@@ -122,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         parse_eps_dist(args.eps_dist)  # validate early
     if args.timesteps < 1:
         raise SystemExit(f"--timesteps must be >= 1, got {args.timesteps}")
+    if args.eval_freq < 0 or args.eval_episodes < 1:
+        raise SystemExit(f"need --eval-freq >= 0 and --eval-episodes >= 1, got {args.eval_freq}, "
+                         f"{args.eval_episodes}")
     hp = load_hyperparams(args.algo, args.env, args.hyperparams)
     set_torch_threads(args.threads)
     seed_everything(args.seed)
@@ -159,12 +206,15 @@ def main(argv: list[str] | None = None) -> int:
     model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
     write_json(out / "config.json", config)
     n_envs = int(hp.get("n_envs", 1))
-    callbacks = CallbackList([
+    callbacks = [
         CheckpointCallback(max(args.checkpoint_freq // n_envs, 1), str(out / "checkpoints"),
                            name_prefix="model", save_replay_buffer=args.algo != "ppo",
                            save_vecnormalize=bool(hp.get("normalize"))),
         SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)),
-    ])
+    ]
+    if args.eval_freq > 0:
+        callbacks.append(eval_callback(args, hp, out, venv))
+    callbacks = CallbackList(callbacks)
     remaining = args.timesteps - model.num_timesteps
     t0 = time.time()
     if remaining > 0:

@@ -12,6 +12,11 @@ sp_gym/ArmMotor-v0:
   clip_range: 0.2
   ent_coef: 0.0
   policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
+  # Reward shaping for the learner only (SafetyPenalty; evaluation reports the task reward):
+  # without it PPO learns to lean on the filter at the joint limit, where the full model's
+  # lagging currents make the filter oscillate across the boundary at eps = 0.005.
+  intervention_penalty: 1.0  # per step on which the filter corrected the action
+  violation_penalty: 100.0   # per step with info["cost"] > 0
 sp_gym/Toy-v0:
   n_envs: 4
   normalize: true
