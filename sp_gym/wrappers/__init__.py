@@ -1,5 +1,5 @@
 """Safety wrappers: the reduced-order CBF filter, the per-episode safety monitor, eps sampling
-and the intervention penalty for training."""
+and the safety penalty (reward shaping) for training."""
 
 from sp_gym.wrappers.random_eps import RandomEps, parse_eps_dist
 from sp_gym.wrappers.safety_filter import FILTER_INFO_KEYS, CBFSafetyFilter
