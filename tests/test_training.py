@@ -952,6 +952,10 @@ def test_periodic_evaluation_keeps_the_best_model(tmp_path: Path) -> None:
     assert best_model.predict(obs, deterministic=True)[0].shape == final_model.predict(obs)[0].shape
     with pytest.raises(InvalidParameterError, match="which"):
         evaluate_script.load_run(out, "latest")
+    # a fresh run into the same directory that never evaluates drops the stale best model
+    rc, _ = train_inprocess([a if a != "100" else "1000" for a in argv])
+    assert rc == 0 and not (out / "best_model.zip").exists() and not (out / "best.json").exists()
+    assert evaluate_script.run_files(out, "best")[0] == out / "model.zip"
 
 
 def test_eval_arguments_are_validated(tmp_path: Path) -> None:

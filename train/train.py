@@ -181,6 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     config = {"args": vars(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:]}
+    if not args.resume:
+        # a fresh run must not leave an older run's best model for evaluate.py to pick up
+        for name in ("best_model.zip", "best_vecnormalize.pkl", "best.json", "evaluations.npz"):
+            (out / name).unlink(missing_ok=True)
     venv = make_vec_env(args, hp, out)
     ckpt = newest_checkpoint(out) if args.resume else None
     if args.resume and ckpt is None:
