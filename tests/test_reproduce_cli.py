@@ -39,28 +39,27 @@ def _run_cli(argv: list[str]) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
-@pytest.fixture(scope="module")
-def toy_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
-    out = tmp_path_factory.mktemp("toy")
-    rc, text = _run_cli(["reproduce", "toy", "--out", str(out)])
+def _reproduce(factory: pytest.TempPathFactory, which: str) -> tuple[Path, dict[str, Any], str]:
+    """``sp-gym reproduce WHICH`` into a fresh directory: ``(out, summary.json, printed text)``."""
+    out = factory.mktemp(which)
+    rc, text = _run_cli(["reproduce", which, "--out", str(out)])
     assert rc == 0
     return out, json.loads((out / "summary.json").read_text()), text
+
+
+@pytest.fixture(scope="module")
+def toy_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
+    return _reproduce(tmp_path_factory, "toy")
 
 
 @pytest.fixture(scope="module")
 def opt_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
-    out = tmp_path_factory.mktemp("optimizer")
-    rc, text = _run_cli(["reproduce", "optimizer", "--out", str(out)])
-    assert rc == 0
-    return out, json.loads((out / "summary.json").read_text()), text
+    return _reproduce(tmp_path_factory, "optimizer")
 
 
 @pytest.fixture(scope="module")
 def arm_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
-    out = tmp_path_factory.mktemp("arm")
-    rc, text = _run_cli(["reproduce", "arm", "--out", str(out)])
-    assert rc == 0
-    return out, json.loads((out / "summary.json").read_text()), text
+    return _reproduce(tmp_path_factory, "arm")
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
