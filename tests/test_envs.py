@@ -457,3 +457,44 @@ def test_render_without_mode_warns():
         warnings.simplefilter("always")
         assert env.unwrapped.render() is None
     assert any("render_mode" in str(r.message) for r in records)
+
+
+def test_arm_wide_start_distribution_is_safe_and_covers_the_swing() -> None:
+    env = gym.make("sp_gym/ArmMotor-v0", init_noise=(3.1, 1.3))
+    system = env.unwrapped.system
+    margins = np.empty(system.n_constraints)
+    q = []
+    for seed in range(300):
+        obs, info = env.reset(seed=seed)
+        y = env.unwrapped._integrator.y
+        system.kernels.constraint_values(y[:4], system.p, margins)
+        assert margins.min() >= 0.0 and info["min_margin"] >= 0.0
+        assert np.all(y[2:] == 0.0)  # at rest, no current
+        q.append(y[:2].copy())
+    q = np.array(q)
+    assert q[:, 0].min() >= 0.0 and q[:, 0].max() <= 3.1 and np.abs(q[:, 1]).max() <= 1.3
+    # spread over the swing, not stuck near the hanging start
+    assert np.percentile(q[:, 0], 90) > 2.5 and np.percentile(q[:, 0], 10) < 0.5
+
+
+def test_arm_default_start_stream_is_unchanged() -> None:
+    # a scalar init_noise draws q1 ~ U[0, n] then q2 ~ U[-n, n] from the env's generator
+    env = gym.make("sp_gym/ArmMotor-v0", init_noise=0.01)
+    env.reset(seed=7)
+    rng = np.random.default_rng(7)
+    expected = [rng.uniform(0.0, 0.01), rng.uniform(-0.01, 0.01)]
+    np.testing.assert_array_equal(env.unwrapped._integrator.y[:2], expected)
+
+
+@pytest.mark.parametrize("noise", [(1.0, 2.0, 3.0), (0.1, -0.1), (math.nan, 0.1)])
+def test_arm_bad_init_noise(noise) -> None:
+    with pytest.raises(InvalidParameterError, match="init_noise"):
+        gym.make("sp_gym/ArmMotor-v0", init_noise=noise)
+
+
+def test_arm_start_distribution_without_a_safe_state_is_reported() -> None:
+    # every obstacle covers the whole reachable workspace: no start is safe
+    env = gym.make("sp_gym/ArmMotor-v0", init_noise=(0.5, 0.5), obstacle_centres=((0.0, 0.0),),
+                   obstacle_radius=5.0)
+    with pytest.raises(InvalidParameterError, match="no safe start"):
+        env.reset(seed=0)

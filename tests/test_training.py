@@ -227,6 +227,7 @@ def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Pa
     from sp_gym.wrappers import SafetyPenalty
 
     hp_set = {**PPO_HP, "env_kwargs": {"target_bonus": 0.5, "bonus_width": 0.2},
+              "train_env_kwargs": {"init_noise": [3.0, 1.0]},
               "intervention_penalty": 0.25, "violation_penalty": 3.0}
     hp = tmp_path / "hp.yaml"
     hp.write_text(yaml.safe_dump({ARM: hp_set}))
@@ -238,9 +239,15 @@ def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Pa
     assert read_config(out)["hyperparams"] == hp_set
     for env in model.get_env().venv.envs:
         assert env.unwrapped.target_bonus == 0.5 and env.unwrapped.bonus_width == 0.2
+        assert env.unwrapped.init_noise == (3.0, 1.0)  # train_env_kwargs: training envs only
         penalty = _find_wrapper(env, SafetyPenalty)
         assert penalty is not None and (penalty.intervention, penalty.violation) == (0.25, 3.0)
     # unfiltered training charges violations only (there is no filter to intervene)
+    # ... not the periodic evaluation's env
+    eval_env = train_script.make_vec_env(SimpleNamespace(**{**read_config(out)["args"], "resume": False}),
+                                         hp_set, out, training=False)
+    assert eval_env.envs[0].unwrapped.init_noise == (0.01, 0.01)
+    assert eval_env.envs[0].unwrapped.target_bonus == 0.5
     rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "none", "--eps", "0.005",
                                  "--timesteps", "100", "--seed", "0", "--out", str(tmp_path / "r2"),
                                  "--hyperparams", str(hp), *FAST])

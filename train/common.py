@@ -18,14 +18,15 @@ ALGOS = ("ppo", "sac", "td3")
 HYPERPARAMS = Path(__file__).with_name("hyperparams")
 #: yaml keys read by the scripts; everything else goes to the SB3 algorithm's constructor.
 NON_ALGO_KEYS = ("n_envs", "normalize", "policy", "action_noise_std", "env_kwargs",
-                 "intervention_penalty", "violation_penalty")
+                 "train_env_kwargs", "intervention_penalty", "violation_penalty")
 
 
-def env_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
-    """The ``env_kwargs`` block of a hyperparameter set (keywords for ``gym.make``)."""
-    kw = hp.get("env_kwargs") or {}
+def env_kwargs(hp: dict[str, Any], key: str = "env_kwargs") -> dict[str, Any]:
+    """The ``env_kwargs`` (or ``train_env_kwargs``) block of a hyperparameter set: keywords for
+    ``gym.make``."""
+    kw = hp.get(key) or {}
     if not isinstance(kw, dict):
-        raise InvalidParameterError(f"env_kwargs must be a mapping, got {kw!r}")
+        raise InvalidParameterError(f"{key} must be a mapping, got {kw!r}")
     return dict(kw)
 
 

@@ -14,7 +14,8 @@ says when), which ``evaluate.py`` loads by default. PPO's deterministic policy c
 in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
 
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
-(keywords for ``gym.make``), ``intervention_penalty`` and ``violation_penalty``
+(keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
+the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``
 (:class:`sp_gym.wrappers.SafetyPenalty`, training reward only), ``action_noise_std`` (TD3), and
 ``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``.
 """
@@ -82,8 +83,9 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, traini
 
     def factory(rank: int) -> Any:
         def _make() -> Any:
+            kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
             env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
-                           rescale=True, eps_dist=args.eps_dist, **env_kwargs(hp))
+                           rescale=True, eps_dist=args.eps_dist, **kwargs)
             if any(penalty.values()):
                 env = SafetyPenalty(env, **penalty)
             # on --resume, append to the episode logs instead of truncating them

@@ -13,6 +13,9 @@ from sp_gym.errors import InvalidParameterError
 from sp_gym.systems.arm import ArmParams, ArmSystem
 from sp_gym.systems.base import check_finite_positive, replace_params
 
+#: Redraws of an unsafe start before :meth:`ArmMotorEnv.reset` gives up.
+_MAX_START_DRAWS = 1000
+
 
 class ArmMotorEnv(SlowFastEnv):
     """A planar two-link arm in the vertical plane whose joints are driven by DC motors.
@@ -70,10 +73,13 @@ class ArmMotorEnv(SlowFastEnv):
 
     ## Starting State
 
-    At rest, :math:`q_1 \\sim U[0, n]`, :math:`q_2 \\sim U[-n, n]` with ``n = init_noise`` (rad;
-    :math:`q_1 \\ge 0` keeps the start inside the joint limit), :math:`\\omega = 0`, :math:`I = 0`.
-    ``reset(options={"state": [q1, q2, w1, w2, I1, I2]})`` sets an exact state (the paper's
-    experiment starts at all zeros).
+    At rest, :math:`q_1 \\sim U[0, n_1]`, :math:`q_2 \\sim U[-n_2, n_2]` with
+    ``init_noise = n`` or ``(n1, n2)`` (rad; :math:`q_1 \\ge 0` keeps the start inside the joint
+    limit), :math:`\\omega = 0`, :math:`I = 0`. Draws that violate a constraint (a wide
+    ``init_noise`` reaches the obstacles and the joint limits) are redrawn, so every start is
+    safe; e.g. ``init_noise=(3.1, 1.3)`` starts anywhere in the safe part of the swing, the
+    exploration that learned swing-ups need. ``reset(options={"state": [q1, q2, w1, w2, I1,
+    I2]})`` sets an exact state (the paper's experiment starts at all zeros).
 
     ## Episode End
 
@@ -88,7 +94,7 @@ class ArmMotorEnv(SlowFastEnv):
     | ``dt``          | ``0.01``       | control period (s)                                     |
     | ``substeps``    | ``6``          | ETDRK4 sub-steps per control period                    |
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
-    | ``init_noise``  | ``0.01``       | half-width of the initial angle noise (rad)            |
+    | ``init_noise``  | ``0.01``       | width of the initial angle noise, or ``(n1, n2)`` (rad) |
     | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
     | ``target_bonus`` | ``2.0``       | height :math:`c` of the Gaussian bonus at the target   |
     | ``bonus_width`` | ``10 deg``     | its width :math:`\\sigma` (rad)                         |
@@ -131,7 +137,10 @@ class ArmMotorEnv(SlowFastEnv):
         self.q_target = np.asarray(q_target, dtype=np.float64).reshape(-1)
         if self.q_target.shape != (2,) or not np.all(np.isfinite(self.q_target)):
             raise InvalidParameterError(f"q_target must be two finite angles (rad), got {q_target!r}")
-        self.init_noise = check_finite_positive("init_noise", init_noise, allow_zero=True)
+        widths = [init_noise, init_noise] if np.ndim(init_noise) == 0 else list(np.ravel(init_noise))
+        if len(widths) != 2:
+            raise InvalidParameterError(f"init_noise must be a number or two numbers (rad), got {init_noise!r}")
+        self.init_noise = tuple(check_finite_positive("init_noise", v, allow_zero=True) for v in widths)
         try:
             w_w, w_a = (float(v) for v in reward_weights)
         except (TypeError, ValueError):
@@ -146,11 +155,18 @@ class ArmMotorEnv(SlowFastEnv):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
     def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        n = self.init_noise
+        n1, n2 = self.init_noise
         y = np.zeros(6)
-        y[0] = rng.uniform(0.0, n) if n > 0 else 0.0
-        y[1] = rng.uniform(-n, n) if n > 0 else 0.0
-        return y
+        margins = np.empty(self.system.n_constraints)
+        for _ in range(_MAX_START_DRAWS):
+            y[0] = rng.uniform(0.0, n1) if n1 > 0 else 0.0
+            y[1] = rng.uniform(-n2, n2) if n2 > 0 else 0.0
+            self.system.kernels.constraint_values(y[:4], self.system.p, margins)
+            if margins.min() >= 0.0:
+                return y
+        raise InvalidParameterError(
+            f"no safe start in {_MAX_START_DRAWS} draws with init_noise={self.init_noise}; "
+            "narrow it (the safe set is the joint box minus the obstacles)")
 
     def _reward(self, a: np.ndarray) -> float:
         y = self._integrator.y
