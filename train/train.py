@@ -16,7 +16,9 @@ in training (on the arm it drifts back to leaning on the filter), so the best is
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
 (keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
 the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``
-(:class:`sp_gym.wrappers.SafetyPenalty`, training reward only), ``action_noise_std`` (TD3), and
+(:class:`sp_gym.wrappers.SafetyPenalty`, training reward only: SB3's Monitor, hence
+``rollout/ep_rew_mean``, sees the shaped reward; ``evaluate.py`` reports the task reward),
+``action_noise_std`` (TD3), and
 ``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``.
 """
 
