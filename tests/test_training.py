@@ -969,3 +969,22 @@ def test_eval_arguments_are_validated(tmp_path: Path) -> None:
     for bad in (["--eval-freq", "-1"], ["--eval-episodes", "0"]):
         with pytest.raises(SystemExit, match="eval"):
             train_script.main(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])
+
+
+def test_resume_keeps_the_evaluation_history(tmp_path: Path) -> None:
+    hp = write_hp(tmp_path / "hp.yaml", "ppo")
+    out = tmp_path / "run"
+    base = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--seed", "1",
+            "--out", str(out), "--hyperparams", str(hp), "--eval-freq", "100",
+            "--eval-episodes", "1", "--checkpoint-freq", "100", *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        assert train_inprocess([*base, "--timesteps", "200"])[0] == 0
+        first = np.load(out / "evaluations.npz")["results"].copy()
+        assert train_inprocess([*base, "--timesteps", "400", "--resume"])[0] == 0
+    evals = np.load(out / "evaluations.npz")
+    assert list(evals["timesteps"]) == [100, 200, 300, 400]
+    np.testing.assert_array_equal(evals["results"][:2], first)  # the earlier results, unchanged
+    assert not list(out.glob("evaluations.partial*"))  # written atomically, nothing left over
+    best = json.loads((out / "best.json").read_text())
+    assert best["mean_reward"] == pytest.approx(evals["results"].mean(axis=1).max())

@@ -9,7 +9,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
 
 class SafetyStatsCallback(BaseCallback):
@@ -84,3 +84,35 @@ class SaveBestStats(BaseCallback):
             json.dump(record, fh)
         os.replace(tmp, self.out / "best.json")
         return True
+
+
+class ResumableEvalCallback(EvalCallback):
+    """SB3's ``EvalCallback`` whose ``evaluations.npz`` survives ``--resume`` and crashes.
+
+    With ``resume=True`` the evaluations already in ``log_path/evaluations.npz`` are loaded and
+    the new ones appended (SB3's own callback starts an empty history and overwrites the file),
+    and every write goes to a temporary file first, replaced atomically (a crash never leaves
+    a half-written file).
+    """
+
+    def __init__(self, *args, resume: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._final_npz = None
+        if self.log_path is not None:
+            self._final_npz = Path(self.log_path + ".npz")
+            if resume and self._final_npz.exists():
+                with np.load(self._final_npz) as old:
+                    self.evaluations_timesteps = [int(t) for t in old["timesteps"]]
+                    self.evaluations_results = [list(r) for r in old["results"]]
+                    self.evaluations_length = [list(n) for n in old["ep_lengths"]]
+                    if "successes" in old:
+                        self.evaluations_successes = [list(x) for x in old["successes"]]
+            self.log_path = str(self._final_npz.with_name("evaluations.partial"))
+
+    def _on_step(self) -> bool:
+        result = super()._on_step()
+        if self._final_npz is not None:
+            partial = Path(self.log_path + ".npz")
+            if partial.exists():
+                os.replace(partial, self._final_npz)
+        return result

@@ -10,7 +10,8 @@ Writes into ``--out``: ``model.zip``, ``config.json`` (the exact arguments and h
 Every ``--eval-freq`` steps the deterministic policy is evaluated on ``--eval-episodes``
 episodes of a separate env (SB3's ``EvalCallback``; the shaped training reward, penalties
 included); the best one is kept as ``best_model.zip`` + ``best_vecnormalize.pkl`` (``best.json``
-says when), which ``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
+says when; every evaluation is kept in ``evaluations.npz``, which ``--resume`` extends), which
+``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
 in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
 
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
@@ -138,8 +139,7 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
     """SB3's ``EvalCallback`` keeping the best deterministic policy (by the shaped training
     reward, penalties included) as ``best_model.zip`` + ``best_vecnormalize.pkl``; ``best.json``
     records when, and lets ``--resume`` continue the comparison."""
-    from sp_gym_callbacks import SaveBestStats
-    from stable_baselines3.common.callbacks import EvalCallback
+    from sp_gym_callbacks import ResumableEvalCallback, SaveBestStats
     from stable_baselines3.common.vec_env import VecNormalize
 
     eval_env = make_vec_env(args, hp, out, training=False)
@@ -147,9 +147,10 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
         # statistics are copied from the training env before every evaluation
         eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=venv.gamma)
     n_envs = int(hp.get("n_envs", 1))
-    cb = EvalCallback(eval_env, callback_on_new_best=SaveBestStats(out), n_eval_episodes=args.eval_episodes,
-                      eval_freq=max(args.eval_freq // n_envs, 1), best_model_save_path=str(out),
-                      log_path=str(out), deterministic=True, verbose=0)
+    cb = ResumableEvalCallback(eval_env, callback_on_new_best=SaveBestStats(out),
+                               n_eval_episodes=args.eval_episodes,
+                               eval_freq=max(args.eval_freq // n_envs, 1), best_model_save_path=str(out),
+                               log_path=str(out), deterministic=True, verbose=0, resume=args.resume)
     best = out / "best.json"
     if args.resume and best.exists():
         import json
