@@ -71,7 +71,7 @@ def test_monitor_statistics_are_unchanged_by_the_penalty() -> None:
 @pytest.mark.parametrize("kwargs,match", [
     ({"intervention": -0.1}, "intervention must be finite and >= 0"),
     ({"violation": math.nan}, "violation must be finite and >= 0"),
-    ({"violation": "a lot"}, "violation must be a number"),
+    ({"violation": "a lot"}, "violation must be a real number"),
 ])
 def test_bad_weights_are_rejected(kwargs, match) -> None:
     with pytest.raises(InvalidParameterError, match=match):

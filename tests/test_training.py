@@ -209,7 +209,7 @@ def test_arm_ppo_with_random_eps(arm_run: dict[str, Any]) -> None:
     eps = [e.unwrapped.eps for e in venv.venv.envs]
     assert len(eps) == 2 and len(set(eps)) == 2
     assert all(1e-3 <= e <= 3e-2 for e in eps)
-    assert all(_has_random_eps(e) for e in venv.venv.envs)
+    assert all(_find_wrapper(e, RandomEps) is not None for e in venv.venv.envs)
 
     obs = fixed_obs(6)
     model, _, transform = evaluate_script.load_run(out)
@@ -267,14 +267,6 @@ def _find_wrapper(env: Any, cls: type) -> Any:
             return env
         env = env.env
     return None
-
-
-def _has_random_eps(env: Any) -> bool:
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, RandomEps):
-            return True
-        env = env.env
-    return False
 
 
 # ---------------------------------------------------------------------------------------------

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from collections import deque
 from pathlib import Path
 
 import numpy as np
+from common import write_json
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 
 
@@ -78,11 +78,8 @@ class SaveBestStats(BaseCallback):
             os.close(fd)
             parent.eval_env.save(tmp)
             os.replace(tmp, self.out / "best_vecnormalize.pkl")
-        record = {"timesteps": int(self.num_timesteps), "mean_reward": float(parent.best_mean_reward)}
-        fd, tmp = tempfile.mkstemp(dir=self.out, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            json.dump(record, fh)
-        os.replace(tmp, self.out / "best.json")
+        write_json(self.out / "best.json",
+                   {"timesteps": int(self.num_timesteps), "mean_reward": float(parent.best_mean_reward)})
         return True
 
 

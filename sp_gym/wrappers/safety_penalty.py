@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import math
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
 
-from sp_gym.errors import InvalidParameterError
+from sp_gym.systems.base import check_finite_positive
 
 
 class SafetyPenalty(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
@@ -51,8 +50,8 @@ class SafetyPenalty(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
                  violation: float = 0.0) -> None:
         gym.utils.RecordConstructorArgs.__init__(self, intervention=intervention, violation=violation)
         gym.Wrapper.__init__(self, env)
-        self.intervention = _weight("intervention", intervention)
-        self.violation = _weight("violation", violation)
+        self.intervention = check_finite_positive("intervention", intervention, allow_zero=True)
+        self.violation = check_finite_positive("violation", violation, allow_zero=True)
         if self.intervention > 0.0 and not _has_filter(env):
             raise TypeError("SafetyPenalty(intervention > 0) needs an env wrapped by CBFSafetyFilter "
                             f"(it reads info['filter/intervened']), got {env}")
@@ -66,16 +65,6 @@ class SafetyPenalty(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
             penalty += self.violation
         info["penalty"] = penalty
         return obs, float(reward) - penalty, terminated, truncated, info
-
-
-def _weight(name: str, value: Any) -> float:
-    try:
-        w = float(value)
-    except (TypeError, ValueError):
-        raise InvalidParameterError(f"{name} must be a number >= 0, got {value!r}") from None
-    if not (math.isfinite(w) and w >= 0.0):
-        raise InvalidParameterError(f"{name} must be finite and >= 0, got {value!r}")
-    return w
 
 
 def _has_filter(env: gym.Env[Any, Any]) -> bool:
