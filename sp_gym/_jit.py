@@ -8,8 +8,11 @@ same functions uncompiled: identical results, about 100x slower, useful for debu
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -27,8 +30,100 @@ except ImportError:  # pragma: no cover
     HAVE_NUMBA = False
 
 
+#: Kernels are compiled without numba's reference-counting runtime (NRT). With it, every array
+#: view and every array argument of a compiled call costs an atomic increment and decrement of
+#: the owner's reference count: about 1,500 atomic operations per arm control step, a quarter of
+#: the stepper's time. Without it views and calls are free; the price is that such a kernel
+#: cannot allocate an array (numba refuses to compile one that does), which the hot path never
+#: needs. The few kernels that allocate use :func:`njit_alloc`.
+#: (Fused multiply-adds, ``fastmath={"contract"}``, were tried and left out: 3% faster, but the
+#: same formula then rounds differently where it is compiled into different callers.)
+_KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "_nrt": False}
+
+
+_ROOT = Path(__file__).resolve().parent
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are cached: ``$SP_GYM_CACHE_DIR``, default ``~/.cache/sp_gym/kernels``."""
+    env = os.environ.get("SP_GYM_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "sp_gym" / "kernels"
+
+
+@functools.cache
+def source_digest() -> str:
+    """Digest of every sp_gym source file and the numba version: the cache key of all kernels.
+
+    Numba keys its on-disk cache on the caching function's own file and bytecode only. A kernel
+    that inlines or calls kernels of other files (the arm's dynamics inline
+    :func:`sp_gym._fastmath.sincos`; a generated stepper calls everything) would otherwise keep
+    running stale machine code after any of those files changed, also across upgrades. So every
+    sp_gym kernel is cached under this digest (see :class:`_PackageCacheLocator`), and the
+    generated modules carry it in their names.
+    """
+    h = hashlib.sha256()
+    for path in sorted(_ROOT.rglob("*.py")):
+        h.update(str(path.relative_to(_ROOT)).encode())
+        h.update(path.read_bytes())
+    h.update((_numba.__version__ if _numba is not None else "none").encode())
+    return h.hexdigest()[:16]
+
+
+if _numba is not None:
+    from numba.core import caching as _caching
+
+    class _PackageCacheLocator(_caching._CacheLocator):
+        """Numba cache locator for sp_gym's own kernels: ``cache_dir()/numba/<digest>/...``.
+
+        Tried before numba's own locators; declines (``None``) every function outside sp_gym.
+        """
+
+        def __init__(self, py_func: Callable[..., Any], py_file: str) -> None:
+            self._lineno = py_func.__code__.co_firstlineno
+            rel = Path(py_file).resolve().relative_to(_ROOT).with_suffix("")
+            self._path = str(cache_dir() / "numba" / source_digest() / rel)
+
+        def get_cache_path(self) -> str:
+            return self._path
+
+        def get_source_stamp(self) -> str:
+            return source_digest()
+
+        def get_disambiguator(self) -> str:
+            return str(self._lineno)
+
+        @classmethod
+        def from_function(cls, py_func: Callable[..., Any], py_file: str) -> _PackageCacheLocator | None:
+            try:
+                Path(py_file).resolve().relative_to(_ROOT)
+            except (ValueError, OSError):
+                return None
+            self = cls(py_func, py_file)
+            try:
+                self.ensure_cache_path()
+            except OSError:
+                return None  # unwritable: numba's own locators decide
+            return self
+
+    if _PackageCacheLocator not in _caching.CacheImpl._locator_classes:
+        _caching.CacheImpl._locator_classes.insert(0, _PackageCacheLocator)
+
+
 def njit(func: F) -> F:
-    """Compile ``func`` in nopython mode with an on-disk cache (identity without numba)."""
+    """Compile an allocation-free kernel in nopython mode, cached on disk, without the NRT.
+
+    Identity without numba. See ``_KERNEL_OPTIONS`` for why the NRT is off.
+    """
+    if _numba is None:
+        return func
+    return _numba.njit(**_KERNEL_OPTIONS)(func)  # type: ignore[return-value]
+
+
+def njit_alloc(func: F) -> F:
+    """Like :func:`njit` for a kernel that allocates arrays (with the NRT; not for hot paths)."""
     if _numba is None:
         return func
     return _numba.njit(cache=True, nogil=True)(func)  # type: ignore[return-value]
@@ -43,14 +138,14 @@ def njit_inline(func: F) -> F:
     """
     if _numba is None:
         return func
-    return _numba.njit(cache=True, nogil=True, inline="always")(func)  # type: ignore[return-value]
+    return _numba.njit(**_KERNEL_OPTIONS, inline="always")(func)  # type: ignore[return-value]
 
 
 def njit_nocache(func: F) -> F:
     """Compile a closure built at run time (closures cannot be cached on disk)."""
     if _numba is None:
         return func
-    return _numba.njit(cache=False, nogil=True)(func)  # type: ignore[return-value]
+    return _numba.njit(**{**_KERNEL_OPTIONS, "cache": False})(func)  # type: ignore[return-value]
 
 
 def is_compiled(func: Callable[..., Any]) -> bool:

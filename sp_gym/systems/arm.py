@@ -41,7 +41,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from sp_gym._jit import njit, njit_inline
+from sp_gym._fastmath import sincos
+from sp_gym._jit import njit, njit_alloc, njit_inline
 from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.barriers import hocbf_lift, soft_min_update
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
@@ -115,10 +116,20 @@ class ArmParams:
 
 
 @njit_inline
-def mass_matrix(q2, p):
-    """Entries ``(M11, M12, M22)`` of :math:`M(q)` (depends on :math:`q_2` only)."""
+def angles(q1, q2):
+    """``(sin q1, cos q1, sin q2, cos q2, sin(q1+q2), cos(q1+q2))`` from two :func:`sincos`.
+
+    Every arm kernel takes its trigonometry from here: two shared argument reductions instead of
+    up to six C-library calls (the sum angle by the addition theorem, within 3e-16).
+    """
+    s1, c1 = sincos(q1)
+    s2, c2 = sincos(q2)
+    return s1, c1, s2, c2, s1 * c2 + c1 * s2, c1 * c2 - s1 * s2
+
+
+@njit_inline
+def _mass(c2, p):
     m, l, lc, J = p[_M], p[_L], p[_LC], p[_J]
-    c2 = math.cos(q2)
     m22 = J + m * lc * lc
     m12 = m22 + m * l * lc * c2
     m11 = 2.0 * J + m * (2.0 * lc * lc + l * l + 2.0 * l * lc * c2)
@@ -126,20 +137,35 @@ def mass_matrix(q2, p):
 
 
 @njit_inline
+def _gravity(s1, s12, p):
+    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
+    return m * g * ((lc + l) * s1 + lc * s12), m * g * lc * s12
+
+
+@njit_inline
+def mass_matrix(q2, p):
+    """Entries ``(M11, M12, M22)`` of :math:`M(q)` (depends on :math:`q_2` only)."""
+    return _mass(sincos(q2)[1], p)
+
+
+@njit_inline
 def gravity(q1, q2, p):
     """:math:`G(q)`, the gradient of the potential energy."""
-    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
-    s12 = math.sin(q1 + q2)
-    return m * g * ((lc + l) * math.sin(q1) + lc * s12), m * g * lc * s12
+    s1, _, _, _, s12, _ = angles(q1, q2)
+    return _gravity(s1, s12, p)
 
 
 @njit_inline
 def _accel(x, tau1, tau2, p, out):
-    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included)."""
+    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included).
+
+    Returns ``(M11, M12, M22)/det(M)``'s pieces ``(m11, m12, m22, det)`` for reuse.
+    """
     q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
-    m11, m12, m22 = mass_matrix(q2, p)
-    hc = -p[_M] * p[_L] * p[_LC] * math.sin(q2)
-    g1, g2 = gravity(q1, q2, p)
+    s1, _, s2, c2, s12, _ = angles(q1, q2)
+    m11, m12, m22 = _mass(c2, p)
+    hc = -p[_M] * p[_L] * p[_LC] * s2
+    g1, g2 = _gravity(s1, s12, p)
     r1 = tau1 - hc * (2.0 * w1 * w2 + w2 * w2) - g1
     r2 = tau2 + hc * w1 * w1 - g2
     det = m11 * m22 - m12 * m12
@@ -147,6 +173,7 @@ def _accel(x, tau1, tau2, p, out):
     out[1] = w2
     out[2] = (m22 * r1 - m12 * r2) / det
     out[3] = (m11 * r2 - m12 * r1) / det
+    return m11, m12, m22, det
 
 
 @njit
@@ -186,19 +213,25 @@ def slow_jac_z(x, p, B):
 @njit
 def reduced_affine(x, p, f0, G):
     bf = p[_B] + p[_KI] * p[_KW] / p[_R]
-    _accel(x, -bf * x[2], -bf * x[3], p, f0)
-    # G = (df/dI) dI_eq/dV = B R^-1
-    slow_jac_z(x, p, G)
-    for i in range(4):
-        G[i, 0] /= p[_R]
-        G[i, 1] /= p[_R]
+    m11, m12, m22, det = _accel(x, -bf * x[2], -bf * x[3], p, f0)
+    # G = (df/dI) dI_eq/dV = B R^-1, B = slow_jac_z
+    k = p[_KI] / (p[_R] * det)
+    G[0, 0] = 0.0
+    G[0, 1] = 0.0
+    G[1, 0] = 0.0
+    G[1, 1] = 0.0
+    G[2, 0] = k * m22
+    G[2, 1] = -k * m12
+    G[3, 0] = -k * m12
+    G[3, 1] = k * m11
 
 
 @njit_inline
 def end_effector(q1, q2, p):
     """:math:`p(q)` in metres."""
     l = p[_L]
-    return l * (math.sin(q1) + math.sin(q1 + q2)), -l * (math.cos(q1) + math.cos(q1 + q2))
+    s1, c1, _, _, s12, c12 = angles(q1, q2)
+    return l * (s1 + s12), -l * (c1 + c12)
 
 
 @njit
@@ -225,8 +258,7 @@ def constraint_values(x, p, out):
 def constraints_q(q1, q2, p, val, grad, hess):
     """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
     l = p[_L]
-    s1, c1 = math.sin(q1), math.cos(q1)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    s1, c1, _, _, s12, c12 = angles(q1, q2)
     px, py = l * (s1 + s12), -l * (c1 + c12)
     # Jacobian of p(q) and second derivatives d2p_k / dq_a dq_b.
     j00, j01 = l * (c1 + c12), l * c12
@@ -258,7 +290,7 @@ def constraints_q(q1, q2, p, val, grad, hess):
         hess[j, 1, 1] = 2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11)
 
 
-@njit
+@njit_alloc
 def constraints(x, p, out, grad):
     n_c = n_constraints(p)
     g2 = np.empty((n_c, 2))
@@ -271,7 +303,7 @@ def constraints(x, p, out, grad):
         grad[j, 3] = 0.0
 
 
-@njit
+@njit_alloc
 def hocbf_values(x, p, h_out, grad_out):
     """The lifted constraints :math:`h_j(q, \\omega)` ``(N_c,)`` and gradients ``(N_c, 4)``."""
     n_c = n_constraints(p)
@@ -313,8 +345,7 @@ def barrier(x, p, grad):
         g1 = a * g1 + b * d1
         g2 = a * g2 + b * d2
         g3 = a * g3 + b * d3
-    s1, c1 = math.sin(q1), math.cos(q1)
-    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    s1, c1, _, _, s12, c12 = angles(q1, q2)
     px, py = l * (s1 + s12), -l * (c1 + c12)
     j00, j01 = l * (c1 + c12), l * c12
     j10, j11 = l * (s1 + s12), l * s12
@@ -354,7 +385,8 @@ def pd_voltage(x, q_target, kp, kd, p, out):
 
     :math:`V = R K_I^{-1}(K_p(q_t - q) - K_d\\omega + G(q)) + K_\\omega\\omega`.
     """
-    g1, g2 = gravity(x[0], x[1], p)
+    s1, _, _, _, s12, _ = angles(x[0], x[1])
+    g1, g2 = _gravity(s1, s12, p)
     s = p[_R] / p[_KI]
     out[0] = s * (kp * (q_target[0] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2]
     out[1] = s * (kp * (q_target[1] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3]
@@ -366,7 +398,8 @@ def pd_nominal(x, a, p, nom, out):
 
     ``nom = (Kp, Kd, q_target_1, q_target_2)``; ``u_des = pd_voltage(x) + a``.
     """
-    g1, g2 = gravity(x[0], x[1], p)
+    s1, _, _, _, s12, _ = angles(x[0], x[1])
+    g1, g2 = _gravity(s1, s12, p)
     s = p[_R] / p[_KI]
     kp, kd = nom[0], nom[1]
     out[0] = s * (kp * (nom[2] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2] + a[0]
@@ -380,7 +413,7 @@ def energy(x, p):
     w1, w2 = x[2], x[3]
     kin = 0.5 * (m11 * w1 * w1 + 2.0 * m12 * w1 * w2 + m22 * w2 * w2)
     m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
-    c1, c12 = math.cos(x[0]), math.cos(x[0] + x[1])
+    _, c1, _, _, _, c12 = angles(x[0], x[1])
     pot = m * g * (-lc * c1) + m * g * (-l * c1 - lc * c12) + m * g * (lc + l + lc)
     return kin + pot
 

@@ -1,0 +1,75 @@
+"""The compiled-kernel infrastructure: the inlinable sincos and the generated-module cache key."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sp_gym import _codegen
+from sp_gym._fastmath import sincos
+from sp_gym._jit import HAVE_NUMBA, njit
+from sp_gym.systems import arm as arm_mod
+
+
+@njit
+def _sincos_many(xs, s, c):
+    for i in range(xs.shape[0]):
+        s[i], c[i] = sincos(xs[i])
+
+
+def _ulps(got: np.ndarray, want: np.ndarray) -> np.ndarray:
+    return np.abs(got - want) / np.spacing(np.maximum(np.abs(want), np.finfo(float).tiny))
+
+
+@pytest.mark.parametrize("span", [4.0, 1e3, 7.9e5, 1e12])
+def test_sincos_is_within_two_ulps_of_libm(span):
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([rng.uniform(-span, span, 200_000),
+                         # multiples of pi/2 (the reduction's hard cases) and their neighbours
+                         np.arange(-40, 41) * (math.pi / 2),
+                         np.nextafter(np.arange(-40, 41) * (math.pi / 2), np.inf)])
+    s, c = np.empty_like(xs), np.empty_like(xs)
+    _sincos_many(xs, s, c)
+    # relative accuracy where the value is not tiny; absolute 2e-16 everywhere
+    big_s, big_c = np.abs(np.sin(xs)) > 1e-3, np.abs(np.cos(xs)) > 1e-3
+    assert _ulps(s, np.sin(xs))[big_s].max() <= 2.0
+    assert _ulps(c, np.cos(xs))[big_c].max() <= 2.0
+    assert np.abs(s - np.sin(xs)).max() <= 2.3e-16
+    assert np.abs(c - np.cos(xs)).max() <= 2.3e-16
+
+
+def test_sincos_special_values():
+    xs = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 1e-300, -1e-300])
+    s, c = np.empty_like(xs), np.empty_like(xs)
+    _sincos_many(xs, s, c)
+    assert s[0] == 0.0 and c[0] == 1.0 and c[1] == 1.0
+    assert np.all(np.isnan(s[2:5])) and np.all(np.isnan(c[2:5]))
+    assert s[5] == 1e-300 and s[6] == -1e-300 and c[5] == 1.0
+
+
+def test_arm_angles_match_extended_precision():
+    # the sum angle comes from the addition theorem, which is *more* accurate than
+    # sin(q1 + q2) in float64 (rounding q1 + q2 costs up to ulp(q)/2 of argument): compare
+    # against the sum taken in extended precision
+    rng = np.random.default_rng(1)
+    for q1, q2 in rng.uniform(-20, 20, (2000, 2)):
+        got = arm_mod.angles(q1, q2)
+        q12 = np.longdouble(q1) + np.longdouble(q2)
+        want = (math.sin(q1), math.cos(q1), math.sin(q2), math.cos(q2),
+                float(np.sin(q12)), float(np.cos(q12)))
+        np.testing.assert_allclose(got, want, rtol=0, atol=4e-16)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="generated modules need numba")
+def test_generated_module_name_follows_the_package_source(monkeypatch, tmp_path):
+    monkeypatch.setenv("SP_GYM_CACHE_DIR", str(tmp_path))
+    bindings = {"slow": arm_mod.slow}
+    a = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
+    assert _codegen.source_digest() in (tmp_path / f"{a.__name__}.py").read_text()
+    # a changed kernel source anywhere in the package gives a new module (a fresh numba cache)
+    monkeypatch.setattr(_codegen, "source_digest", lambda: "0123456789abcdef")
+    b = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
+    assert b.__name__ != a.__name__
+    assert "0123456789abcdef" in (tmp_path / f"{b.__name__}.py").read_text()
