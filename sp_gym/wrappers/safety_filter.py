@@ -43,6 +43,24 @@ def worst_status(stats: np.ndarray) -> np.ndarray:
                     np.where(stats[..., STAT_INFEASIBLE] > 0, int(FilterStatus.INFEASIBLE),
                              np.where(stats[..., STAT_INTERVENED] > 0,
                                       int(FilterStatus.INTERVENED), int(FilterStatus.SOLVED))))
+
+
+def step_status(stats: list[float]) -> FilterStatus:
+    """:func:`worst_status` of one env's statistics given as a list (the per-step hot path).
+
+    ``np.where`` on 0-d arrays costs about 9 us a step here; plain comparisons cost 0.2 us.
+    """
+    if stats[STAT_FALLBACK] > 0:
+        return FilterStatus.FALLBACK
+    if stats[STAT_INFEASIBLE] > 0:
+        return FilterStatus.INFEASIBLE
+    if stats[STAT_INTERVENED] > 0:
+        return FilterStatus.INTERVENED
+    return FilterStatus.SOLVED
+
+
+_STATUS_NAMES = {status: status.name.lower() for status in FilterStatus}
+
 #: ``info`` keys added by :class:`CBFSafetyFilter`.
 FILTER_INFO_KEYS = (
     "filter/nominal", "filter/applied", "filter/intervened", "filter/status", "filter/correction",
@@ -178,10 +196,10 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             intervened = res.status != FilterStatus.SOLVED
         else:
             obs, reward, terminated, truncated, info = self.env.step(a)
-            st = base._integrator.stats
+            st = base._integrator.stats.tolist()
             evals = int(st[STAT_EVALS])
             fallbacks = int(st[STAT_INFEASIBLE] + st[STAT_FALLBACK])
-            status = FilterStatus(int(worst_status(st)))
+            status = step_status(st)
             intervened = status != FilterStatus.SOLVED
             applied = info["u"]
             correction = float(st[STAT_MAX_CORRECTION])
@@ -192,7 +210,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         info["filter/nominal"] = a
         info["filter/applied"] = np.array(applied, dtype=np.float64)
         info["filter/intervened"] = bool(intervened)
-        info["filter/status"] = status.name.lower()
+        info["filter/status"] = _STATUS_NAMES[status]
         info["filter/correction"] = correction
         info["filter/evals"] = evals
         info["filter/fallbacks"] = fallbacks
