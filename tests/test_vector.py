@@ -580,3 +580,83 @@ def test_filtered_vector_episode_does_not_depend_on_the_previous_one():
     again = _episode(used, 7, ARM_POLICY)
     fresh = _episode(make_vector_env(ARM, [0.005], "qp", max_episode_steps=40), 7, ARM_POLICY)
     np.testing.assert_array_equal(again, fresh)
+
+
+# -- worker processes (workers=k) ---------------------------------------------------------------
+
+def _rollout(venv, actions, seed):
+    obs, _ = venv.reset(seed=seed)
+    out = [obs]
+    infos = []
+    for A in actions:
+        obs, rew, term, trunc, info = venv.step(A)
+        out.append(obs)
+        infos.append((rew, term, trunc, info))
+    return np.array(out), infos
+
+
+def test_workers_give_identical_results_with_filter_monitor_and_autoreset():
+    eps = np.array([0.005, 0.0, 0.001, 0.02, 0.035])
+    kw = {"eps": eps, "max_episode_steps": 12}
+    actions = random_actions(make_vec(ARM, 5, **kw).single_action_space, 30, 5, seed=3)
+    one = VectorSafetyMonitor(VectorCBFSafetyFilter(make_vec(ARM, 5, **kw), method="qp"))
+    two = VectorSafetyMonitor(VectorCBFSafetyFilter(make_vec(ARM, 5, workers=2, **kw),
+                                                    method="qp"))
+    try:
+        assert two.unwrapped.workers == 2 and two.unwrapped._pool_bound
+        obs1, inf1 = _rollout(one, actions, seed=4)
+        obs2, inf2 = _rollout(two, actions, seed=4)
+        np.testing.assert_array_equal(obs1, obs2)
+        for (r1, t1, u1, i1), (r2, t2, u2, i2) in zip(inf1, inf2):
+            np.testing.assert_array_equal(r1, r2)
+            np.testing.assert_array_equal(t1, t2)
+            np.testing.assert_array_equal(u1, u2)
+            assert sorted(i1) == sorted(i2)
+            for k in i1:
+                np.testing.assert_array_equal(np.asarray(i1[k]), np.asarray(i2[k]), err_msg=k)
+        # the filter really ran in the workers (evaluations are counted there)
+        assert np.asarray(inf2[-1][3]["filter/evals"]).sum() > 0
+    finally:
+        two.close()
+    # closing stops the workers; the env keeps working in this process
+    assert two.unwrapped._pool is None
+    two.reset(seed=4)
+    two.step(actions[0])
+
+
+def test_workers_split_the_batch_and_close_frees_shared_memory():
+    venv = make_vec(TOY, 7, workers=3)
+    pool = venv.unwrapped._pool
+    assert [hi - lo for lo, hi in pool._slices] == [2, 3, 2]
+    names = [shm.name for shm in pool._live_blocks]
+    procs = list(pool._procs)
+    venv.reset(seed=0)
+    venv.step(np.zeros((7, 1)))
+    venv.close()
+    assert all(p.poll() is not None for p in procs)
+    from multiprocessing.shared_memory import SharedMemory
+    for name in names:
+        with pytest.raises(FileNotFoundError):
+            SharedMemory(name=name)
+
+
+@pytest.mark.parametrize("workers", [0, -2, 1.5, True])
+def test_bad_workers(workers):
+    with pytest.raises(InvalidParameterError, match="workers"):
+        make_vec(TOY, 2, workers=workers)
+
+
+def test_more_workers_than_envs():
+    with pytest.raises(InvalidParameterError, match="workers=3 exceeds num_envs=2"):
+        make_vec(TOY, 2, workers=3)
+
+
+def test_a_dead_worker_raises_a_clear_error():
+    venv = make_vec(TOY, 4, workers=2)
+    venv.reset(seed=0)
+    proc = venv.unwrapped._pool._procs[1]
+    proc.kill()
+    proc.wait()
+    with pytest.raises(RuntimeError, match="worker .* died"):
+        venv.step(np.zeros((4, 1)))
+    venv.close()

@@ -19,6 +19,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from sp_gym import _codegen
+from sp_gym.envs._parallel import ProcessBatchStepper
 from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
@@ -50,15 +52,25 @@ class SlowFastVectorEnv(VectorEnv):
         num_envs: number of envs.
         max_episode_steps: truncation horizon (from the registration by default).
         eps: a scalar or ``num_envs`` values (``None``: the env's default).
+        workers: processes that step the batch (default 1: in this process). With ``k > 1``
+            the envs are split into ``k`` contiguous slices stepped in parallel by worker
+            processes over shared memory (:mod:`sp_gym.envs._parallel`), with identical results;
+            the kernels themselves stay single-threaded. Call :meth:`close` to stop them.
         **kwargs: the single env's keyword arguments (validated by it).
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, env_cls: type[SlowFastEnv], num_envs: int = 1,
-                 max_episode_steps: int | None = None, eps: Any = None, **kwargs: Any) -> None:
+                 max_episode_steps: int | None = None, eps: Any = None, workers: int = 1,
+                 **kwargs: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+            raise InvalidParameterError(f"workers must be an integer >= 1, got {workers!r}")
+        if workers > num_envs:
+            raise InvalidParameterError(
+                f"workers={workers} exceeds num_envs={num_envs}; use at most one worker per env")
         if kwargs.get("render_mode") is not None:
             raise InvalidParameterError("the native vector envs do not render; use a single env")
         self.num_envs = int(num_envs)
@@ -87,7 +99,16 @@ class SlowFastVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.constraint_names = proto.constraint_names
         n_y = self.system.n_x + self.system.n_z
-        self.Y = np.zeros((self.num_envs, n_y))
+        self.workers = int(workers)
+        self._pool: ProcessBatchStepper | None = None
+        self._pool_bound = False
+        if self.workers > 1:
+            self._pool = ProcessBatchStepper(self.workers, self.num_envs)
+            self.Y = self._pool.array("Y", (self.num_envs, n_y))
+            self._A = self._pool.array("A", (self.num_envs, self.system.n_u))
+            self._active = self._pool.array("active", (self.num_envs,), np.bool_)
+        else:
+            self.Y = np.zeros((self.num_envs, n_y))
         self._Y_prev = np.zeros_like(self.Y)
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
@@ -109,12 +130,28 @@ class SlowFastVectorEnv(VectorEnv):
         self._step_batch = batch
         layout = Layout(self.system, feedback.params.shape[0])
         rtol = 0.0 if feedback is HOLD else self._rtol
-        self.CTX = np.stack([
+        ctx = np.stack([
             layout.new(self.system, float(e), self.dt,
                        n_substeps(self.system, float(e), self.dt, self._proto.substeps),
                        feedback.params, rtol, self._atol)
             for e in self.eps])
-        o = layout.offsets["out"]
+        if self._pool is not None:
+            self._pool_bound = False
+            ref = _codegen.reference(batch)
+            if ref is None:
+                gym.logger.warn(
+                    f"SlowFastVectorEnv: the stepper for feedback {feedback.name!r} is not in the "
+                    "kernel cache (a kernel defined in __main__ or a function, or an unwritable "
+                    "cache directory), so worker processes cannot import it: this feedback runs "
+                    "in this process")
+            else:
+                shared = self._pool.array("CTX", ctx.shape)
+                shared[:] = ctx
+                ctx = shared
+                self._pool.bind(ref)
+                self._pool_bound = True
+        self.CTX = ctx
+        o = self._out_offset = layout.offsets["out"]
         self._out = self.CTX[:, o:o + OUT_U + self.system.n_u]
 
     @property
@@ -183,7 +220,13 @@ class SlowFastVectorEnv(VectorEnv):
         resetting = self._prev_done.copy()
         active = ~resetting
         self._Y_prev[:] = self.Y
-        self._step_batch(self.Y, A, self.CTX, active)
+        if self._pool_bound:
+            assert self._pool is not None
+            self._A[:] = A
+            self._active[:] = active
+            self._pool.step()
+        else:
+            self._step_batch(self.Y, A, self.CTX, active)
         out = self._out
         finite = out[:, OUT_FINITE] > 0.5
         nonfinite = active & ~finite
@@ -232,6 +275,19 @@ class SlowFastVectorEnv(VectorEnv):
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
         return self._proto._success_batch(self.Y)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Stop the worker processes (if any); the env keeps working in this process after."""
+        if self._pool is not None:
+            # private copies first, so that no array views keep the shared blocks mapped
+            self.Y = self.Y.copy()
+            self.CTX = self.CTX.copy()
+            o = self._out_offset
+            self._out = self.CTX[:, o:o + OUT_U + self.system.n_u]
+            self._A = self._active = None  # type: ignore[assignment]
+            self._pool.close()
+            self._pool = None
+            self._pool_bound = False
 
     def set_tolerances(self, rtol: float, atol: float | None = None) -> None:
         """Adaptive sub-step tolerances under a feedback law (as ``SlowFastEnv.set_tolerances``)."""

@@ -1,0 +1,274 @@
+"""Stepping a native vector env's batch in worker processes (``workers=k``).
+
+The compiled stepper is single-threaded by design: numba ``prange`` and BLAS/torch intra-op
+threads ran 4-40x slower at times on the shared 2-core machines this suite is developed on. So
+parallelism is across *processes*: the batch arrays (states ``Y``, actions ``A``, per-env
+contexts ``CTX`` and the ``active`` mask) live in shared memory, and each worker process steps a
+contiguous slice of the envs with the same generated stepper (imported by name from the kernel
+cache, so it runs the very same machine code). Everything else (autoreset, rewards, ``info``)
+stays in the parent. A step costs two small pipe messages per worker on top of the compute.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import subprocess
+import sys
+import tempfile
+import traceback
+import weakref
+from multiprocessing.connection import Client, Connection, Listener
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_ARRAYS = ("Y", "A", "CTX", "active")
+_START_TIMEOUT = 120.0  # seconds for a worker interpreter to start and connect
+
+
+def _attach_untracked(name: str) -> SharedMemory:
+    """Map an existing block without handing it to this process's resource tracker.
+
+    The parent owns (and unlinks) every block; a tracked attachment would be "cleaned up" again
+    by the worker's tracker at exit, with warnings about leaked or missing segments.
+    """
+    try:
+        return SharedMemory(name=name, track=False)  # type: ignore[call-arg]  # Python >= 3.13
+    except TypeError:
+        from multiprocessing import resource_tracker
+
+        shm = SharedMemory(name=name)
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+        return shm
+
+
+def _attach(spec: dict[str, tuple[str, tuple[int, ...], str]]) -> tuple[list[SharedMemory], dict[str, np.ndarray]]:
+    blocks, arrays = [], {}
+    for key, (name, shape, dtype) in spec.items():
+        shm = _attach_untracked(name)
+        blocks.append(shm)
+        arrays[key] = np.ndarray(shape, dtype=dtype, buffer=shm.buf)
+    return blocks, arrays
+
+
+def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child process
+    """Worker loop: ``("bind", ref, spec, lo, hi)``, ``("step",)``, ``("close",)``."""
+    from sp_gym import _codegen
+
+    blocks: list[SharedMemory] = []
+    step_batch = None
+    views: tuple[np.ndarray, ...] = ()
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        try:
+            if msg[0] == "step":
+                step_batch(*views)  # type: ignore[misc]
+                conn.send(("ok",))
+            elif msg[0] == "bind":
+                _, ref, spec, lo, hi = msg
+                views = ()
+                for shm in blocks:
+                    shm.close()
+                blocks, arrays = _attach(spec)
+                step_batch = _codegen.resolve(ref)
+                views = tuple(arrays[k][lo:hi] for k in _ARRAYS)
+                conn.send(("ok",))
+            elif msg[0] == "close":
+                break
+        except Exception:  # reported to the parent, which raises
+            conn.send(("error", traceback.format_exc()))
+    views = ()
+    for shm in blocks:
+        shm.close()
+
+
+def _main() -> None:  # pragma: no cover - runs in the child process
+    address, authkey = sys.argv[1], bytes.fromhex(sys.stdin.readline().strip())
+    conn = Client(address, family="AF_UNIX", authkey=authkey)
+    conn.send(os.getpid())
+    try:
+        _worker(conn)
+    finally:
+        conn.close()
+
+
+def _shutdown(procs: list[Any], conns: list[Connection], blocks: list[SharedMemory]) -> None:
+    for conn in conns:
+        try:
+            conn.send(("close",))
+        except (OSError, ValueError):
+            pass
+    for proc in procs:
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    for conn in conns:
+        conn.close()
+    for shm in blocks:
+        _release(shm)
+
+
+def _release(shm: SharedMemory) -> None:
+    """Unlink a block and unmap it unless array views of it are still alive.
+
+    Unlinking frees the name at once; the memory goes with the last mapping. The parent's
+    arrays hold a buffer export of their block (see :meth:`ProcessBatchStepper.array`), so
+    ``close`` refuses (``BufferError``) while any view lives instead of unmapping memory under
+    it; such blocks are retried by :func:`_sweep`.
+    """
+    try:
+        shm.unlink()
+    except FileNotFoundError:
+        pass
+    try:
+        shm.close()
+    except BufferError:
+        _STILL_MAPPED.append(shm)
+
+
+_STILL_MAPPED: list[SharedMemory] = []
+
+
+def _sweep() -> None:
+    """Unmap released blocks whose views have been collected since."""
+    for shm in list(_STILL_MAPPED):
+        try:
+            shm.close()
+        except BufferError:
+            continue
+        _STILL_MAPPED.remove(shm)
+
+
+class ProcessBatchStepper:
+    """Runs ``step_batch(Y, A, CTX, active)`` on ``workers`` slices of the envs in parallel.
+
+    Args:
+        workers: number of worker processes (>= 2). Each is a fresh interpreter
+            (``python -m sp_gym.envs._parallel``) connected over a local socket with a random
+            key: no state of the parent leaks into it, it is safe beside threads, and, unlike
+            ``multiprocessing``'s spawn, it never re-imports the caller's ``__main__`` (no
+            ``if __name__ == "__main__"`` guard needed).
+        num_envs: batch size; the envs are split into contiguous, near-equal slices.
+
+    Use :meth:`array` to allocate the shared batch arrays, :meth:`bind` to hand the workers a
+    stepper (its ``"module:qualname"`` in the kernel cache) and the arrays, :meth:`step` to run
+    one batched step, :meth:`close` to stop the workers and free the shared memory (also done
+    when the object is collected).
+    """
+
+    def __init__(self, workers: int, num_envs: int) -> None:
+        assert workers >= 2, "use the in-process stepper for a single worker"
+        assert num_envs >= workers, "at least one env per worker"
+        _sweep()
+        self.workers = workers
+        edges = np.linspace(0, num_envs, workers + 1).round().astype(int)
+        self._slices = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        self._conns: list[Connection] = []
+        self._procs: list[subprocess.Popen[bytes]] = []
+        self._blocks: dict[str, SharedMemory] = {}
+        self._specs: dict[str, tuple[str, tuple[int, ...], str]] = {}
+        self._live_blocks: list[SharedMemory] = []  # every block made, released at close
+        authkey = os.urandom(32)
+        self._sockdir = tempfile.mkdtemp(prefix="sp_gym-")
+        address = os.path.join(self._sockdir, "stepper.sock")
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])  # importable from a plain checkout too
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
+            listener._listener._socket.settimeout(_START_TIMEOUT)  # type: ignore[attr-defined]
+            for _ in range(workers):
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "sp_gym.envs._parallel", address],
+                    stdin=subprocess.PIPE, env=env)
+                assert proc.stdin is not None
+                proc.stdin.write(authkey.hex().encode() + b"\n")
+                proc.stdin.close()
+                self._procs.append(proc)
+            try:
+                for _ in range(workers):
+                    self._conns.append(listener.accept())
+                by_pid = {proc.pid: proc for proc in self._procs}
+                self._procs[:] = [by_pid[conn.recv()] for conn in self._conns]
+            except (OSError, EOFError, KeyError) as exc:  # socket.timeout included
+                _shutdown(self._procs, self._conns, [])
+                raise RuntimeError(
+                    f"sp_gym vector-env workers did not start within {_START_TIMEOUT:.0f} s "
+                    f"({exc!r}; exit codes {[p.poll() for p in self._procs]}); "
+                    "check that `python -m sp_gym.envs._parallel` runs in this environment"
+                ) from exc
+        os.rmdir(self._sockdir)
+        self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._conns,
+                                           self._live_blocks)
+
+    def array(self, key: str, shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
+        """A zeroed array in shared memory for batch array ``key`` (one of Y, A, CTX, active)."""
+        assert key in _ARRAYS, key
+        nbytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
+        shm = SharedMemory(create=True, size=nbytes)
+        self._live_blocks.append(shm)
+        old = self._blocks.get(key)
+        self._blocks[key] = shm
+        # numpy keeps no buffer export of a plain buffer object, so unmapping it would leave
+        # the array dangling; a ctypes view holds the export for as long as the array lives
+        raw = (ctypes.c_char * nbytes).from_buffer(shm.buf)
+        arr = np.frombuffer(raw, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+        arr[...] = 0
+        self._specs[key] = (shm.name, tuple(shape), np.dtype(dtype).str)
+        if old is not None:  # the workers map it until the next bind; POSIX keeps it valid
+            try:
+                old.unlink()
+            except FileNotFoundError:
+                pass
+        return arr
+
+    def bind(self, ref: str) -> None:
+        """Hand every worker the stepper ``ref`` and the current shared arrays."""
+        missing = [k for k in _ARRAYS if k not in self._blocks]
+        assert not missing, f"allocate {missing} with array() first"
+        spec = {k: self._specs[k] for k in _ARRAYS}
+        self._run("bind", [("bind", ref, spec, lo, hi) for lo, hi in self._slices])
+
+    def step(self) -> None:
+        """One batched step of every env slice (blocks until all workers are done)."""
+        self._run("step", [("step",)] * self.workers)
+
+    def _run(self, what: str, messages: list[tuple[Any, ...]]) -> None:
+        """Send one message to each worker and wait for every reply; raise on any failure.
+
+        After a failure the workers are stopped: the env that owns this stepper must be rebuilt.
+        """
+        errors = []
+        sent = []
+        for i, (conn, msg) in enumerate(zip(self._conns, messages)):
+            try:
+                conn.send(msg)
+                sent.append(i)
+            except (OSError, ValueError):
+                errors.append(f"worker {i} died (exit code {self._procs[i].poll()})")
+        for i in sent:
+            conn = self._conns[i]
+            try:
+                reply = conn.recv()
+            except (EOFError, OSError):
+                errors.append(f"worker {i} died (exit code {self._procs[i].poll()})")
+                continue
+            if reply[0] != "ok":
+                errors.append(f"worker {i}:\n{reply[1]}")
+        if errors:
+            self.close()
+            raise RuntimeError(f"sp_gym vector-env worker failed during {what}: " + "\n".join(errors))
+
+    def close(self) -> None:
+        """Stop the workers and free the shared memory (idempotent)."""
+        self._finalizer()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    _main()
