@@ -267,7 +267,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                         err = max(err, e)
                 if not math.isfinite(err):
                     err = 1e10
-                fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 * err ** -0.25))
+                fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 / math.sqrt(math.sqrt(err))))
                 if err > 1.0 and h > h_min:
                     for i in range(n_x):
                         x[i] = x0[i]

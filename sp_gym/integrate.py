@@ -39,25 +39,31 @@ STAT_EVALS, STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK, STAT_MAX_CORRECTION
 N_STATS = 5
 
 
+#: Reciprocal factorials 1/n! for the series of :func:`phi1234`.
+_INV_FACT = tuple(1.0 / math.factorial(n) for n in range(32))
+#: Terms of the series for |v| < 2: the first omitted term is below 2^28/29! < 4e-23.
+_N_SERIES = 28
+
+
 @njit
 def phi1234(v):
-    """:math:`\\varphi_1, \\ldots, \\varphi_4` at real ``v``, without cancellation near 0.
+    r""":math:`\varphi_1, \ldots, \varphi_4` at real ``v``, without cancellation near 0.
 
-    :math:`\\varphi_k(v) = \\sum_{n\\ge 0} v^n/(n+k)!`, e.g. :math:`\\varphi_1 = (e^v - 1)/v`.
+    :math:`\varphi_k(v) = \sum_{n\ge 0} v^n/(n+k)!`, e.g. :math:`\varphi_1 = (e^v - 1)/v`.
+    For :math:`|v| < 2` the series by Horner's rule (no divisions: the adaptive stepper
+    evaluates this whenever its sub-step changes), else the recurrence from :math:`e^v`.
     """
-    if abs(v) < 1.0:
+    if abs(v) < 2.0:
         p1 = 0.0
         p2 = 0.0
         p3 = 0.0
         p4 = 0.0
-        term = 1.0  # v^n / n!
-        for n in range(24):
-            d1 = n + 1.0
-            p1 += term / d1
-            p2 += term / (d1 * (n + 2.0))
-            p3 += term / (d1 * (n + 2.0) * (n + 3.0))
-            p4 += term / (d1 * (n + 2.0) * (n + 3.0) * (n + 4.0))
-            term *= v / d1
+        for m in range(_N_SERIES):
+            n = _N_SERIES - 1 - m
+            p1 = p1 * v + _INV_FACT[n + 1]
+            p2 = p2 * v + _INV_FACT[n + 2]
+            p3 = p3 * v + _INV_FACT[n + 3]
+            p4 = p4 * v + _INV_FACT[n + 4]
         return p1, p2, p3, p4
     e = math.exp(v)
     p1 = (e - 1.0) / v

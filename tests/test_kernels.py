@@ -73,3 +73,28 @@ def test_generated_module_name_follows_the_package_source(monkeypatch, tmp_path)
     b = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
     assert b.__name__ != a.__name__
     assert "0123456789abcdef" in (tmp_path / f"{b.__name__}.py").read_text()
+
+
+def _phi_exact(v: float) -> list[float]:
+    from fractions import Fraction
+
+    x = Fraction(v)
+    out = []
+    for k in range(1, 5):
+        total, term = Fraction(0), Fraction(1)
+        for n in range(400):  # enough for |v| <= 60
+            total += term / math.factorial(n + k)
+            term *= x
+        out.append(float(total))
+    return out
+
+
+def test_phi_functions_match_the_exact_series():
+    from sp_gym.integrate import phi1234
+
+    vs = [0.0, 1e-12, -1e-12, -0.5, 0.5, -1.0, 1.0, -1.999, 1.999, -2.0, 2.0, -2.5, 3.0,
+          -10.0, -60.0]
+    for v in vs:
+        got, want = phi1234(v), _phi_exact(v)
+        np.testing.assert_allclose(got, want, rtol=3e-15 if abs(v) >= 2 else 5e-16, atol=0,
+                                   err_msg=f"v={v}")
