@@ -206,6 +206,20 @@ def main() -> None:
         t = time_loop(lambda i: venv.step(acts), steps, 1 if size > 4096 else reps)
         rate = size / t
         add(f"native vector env, N={size}", f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+        venv.close()
+    # the same batch split over worker processes (one per core here)
+    for size in (4096,) if args.quick else (4096, 16384):
+        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size, workers=2,
+                            vectorization_mode="vector_entry_point", eps=1e-3)
+        venv.reset(seed=0)
+        acts = RNG.uniform(-60, 60, (size, 2))
+        venv.step(acts)
+        steps = max(3, (20 * n) // size)
+        t = time_loop(lambda i: venv.step(acts), steps, 1 if size > 4096 else reps)
+        rate = size / t
+        add(f"native vector env, N={size}, workers=2", f"{rate:,.0f}/s",
+            f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+        venv.close()
 
     lines = [
         "# sp_gym benchmark results", "",
