@@ -27,7 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from sp_gym._jit import HAVE_NUMBA, cache_dir, is_compiled, njit_nocache, source_digest
+from sp_gym._jit import (
+    HAVE_NUMBA,
+    cache_dir,
+    is_compiled,
+    njit_inline_nocache,
+    njit_nocache,
+    source_digest,
+)
 
 PREFIX = "sp_gym_generated_"
 _MARKER = "# --- template body ---"
@@ -109,6 +116,7 @@ def instantiate(template: str, bindings: Mapping[str, Any], constants: Mapping[s
             "import math",
             "import numpy as np",
             "from sp_gym._jit import njit as jit",
+            "from sp_gym._jit import njit_inline as jit_inline",
             "from sp_gym._codegen import resolve as _resolve",
         ]
         lines += [f"{name} = _resolve({ref!r})" for name, ref in sorted({**refs, **shared}.items())]
@@ -132,6 +140,7 @@ def instantiate(template: str, bindings: Mapping[str, Any], constants: Mapping[s
             pass  # unwritable cache: fall through to an in-memory (uncached) instance
     namespace: dict[str, Any] = {
         "math": math, "np": np, "jit": njit_nocache if compiled else _identity,
+        "jit_inline": njit_inline_nocache if compiled else _identity,
         "__name__": f"{template}_instance",
     }
     namespace.update({name: resolve(ref) for name, ref in shared.items()})

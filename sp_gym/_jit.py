@@ -141,6 +141,13 @@ def njit_inline(func: F) -> F:
     return _numba.njit(**_KERNEL_OPTIONS, inline="always")(func)  # type: ignore[return-value]
 
 
+def njit_inline_nocache(func: F) -> F:
+    """:func:`njit_inline` for a closure built at run time (not cached)."""
+    if _numba is None:
+        return func
+    return _numba.njit(**{**_KERNEL_OPTIONS, "cache": False}, inline="always")(func)  # type: ignore[return-value]
+
+
 def njit_nocache(func: F) -> F:
     """Compile a closure built at run time (closures cannot be cached on disk)."""
     if _numba is None:

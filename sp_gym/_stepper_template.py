@@ -2,23 +2,30 @@
 
 Not imported directly. Each (system, feedback law) pair gets its own instance in which the free
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
-values), ``project``, ``jac_z``, ``switch``, ``barrier``, the feedback kernel ``fb``, the
-dimensions ``n_x``, ``n_z``, ``n_u``, the decorator ``jit`` and, from :mod:`sp_gym.integrate`,
-``etd_coefficients``, ``N_COEF``, ``N_STATS`` and the ``OUT_*`` offsets. A cacheable instance is
+values), ``slow_cv`` (both at once), ``project``, ``jac_z``, ``switch``, ``barrier``, the
+feedback kernel ``fb``, the dimensions ``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and
+``jit_inline`` and, from :mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``
+and the ``OUT_*`` offsets. A cacheable instance is
 a generated module file, so numba's on-disk cache works for it (closures are never cached).
 """
 # ruff: noqa: F821
 # --- template body ---
 # States beyond float32's range cannot be observed: they count as non-finite (NaN fails too).
 FLOAT32_MAX = 3.4028234663852886e38
-@jit
-def stage_margin(xs, p, cval, best, arg):
-    cvals(xs, p, cval)
+@jit_inline
+def fold_margin(cval, best, arg):
+    """The running minimum ``(best, arg)`` of the constraint values seen, updated by ``cval``."""
     for j in range(cval.shape[0]):
         if cval[j] < best:
             best = cval[j]
             arg = j
     return best, arg
+
+
+@jit_inline
+def stage_margin(xs, p, cval, best, arg):
+    cvals(xs, p, cval)
+    return fold_margin(cval, best, arg)
 
 
 @jit
@@ -75,9 +82,7 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
                 xs[i] += acc
             if not frozen:
                 project(zs, p)
-        if s > 0:
-            best, arg = stage_margin(xs, p, cval, best, arg)
-        # -- the nonlinear remainder N at the stage ----------------------------------------
+        # -- the nonlinear remainder N at the stage (and, for s > 0, the stage's margins) ----
         kx = kx1 if s == 0 else (kx2 if s == 1 else (kx3 if s == 2 else kx4))
         kz = kz1 if s == 0 else (kz2 if s == 1 else (kz3 if s == 2 else kz4))
         if s == 0 and have_k1:
@@ -90,15 +95,15 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
                     kz[i] = g1c[i]
         else:
             fb(xs, zs, a, p, fp, u, stats)
+            if not stiff:
+                z_eq(xs, u, p, zs)
+            slow_cv(xs, zs, u, p, kx, cval)
+            best, arg = fold_margin(cval, best, arg)
             if stiff:
-                slow(xs, zs, u, p, kx)
                 if frozen:
                     fast_mode(zs, xs, u, p, z_ref, kz)
                 else:
                     fast(zs, xs, u, p, kz)
-            else:
-                z_eq(xs, u, p, zs)
-                slow(xs, zs, u, p, kx)
         if stiff:
             for i in range(n_x):
                 acc = 0.0
@@ -124,18 +129,21 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
 
 
 @jit
-def cache_k1(x, z, a, eps, p, fp, stats, u, work):
-    """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (rows 18-20)."""
+def cache_k1(x, z, a, eps, p, fp, stats, u, cval, work):
+    """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (rows 18-20).
+
+    Also leaves the constraint values at ``x`` in ``cval`` (folded in if the sub-step is accepted).
+    """
     f1c, g1c, u1c, zs = work[18, :n_x], work[19, :n_z], work[20, :n_u], work[17, :n_z]
     fb(x, z, a, p, fp, u, stats)
     for i in range(n_u):
         u1c[i] = u[i]
     if eps > 0.0:
-        slow(x, z, u, p, f1c)
+        slow_cv(x, z, u, p, f1c, cval)
         fast(z, x, u, p, g1c)
     else:
         z_eq(x, u, p, zs)
-        slow(x, zs, u, p, f1c)
+        slow_cv(x, zs, u, p, f1c, cval)
 
 
 @jit
@@ -169,7 +177,9 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     f1c, g1c, kx4, kz4 = work[18, :n_x], work[19, :n_z], work[3, :n_x], work[7, :n_z]
     coef_t = work[22:22 + N_COEF, :n_z]
     h_coef = -1.0  # the sub-step that coef_t currently holds
-    best, arg = stage_margin(x, p, cval, math.inf, -1)
+    # the margins are folded in at every evaluated stage (the first stage of a sub-step is its
+    # start), from the first-stage cache of an accepted adaptive sub-step, and at the end
+    best, arg = math.inf, -1
     h = h_max
     if adaptive and 0.0 < adapt[2] < h_max:
         h = adapt[2]
@@ -245,7 +255,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             if stiff:
                 project(z, p)
             if adaptive:
-                cache_k1(x, z, a, eps, p, fp, stats, u, work)
+                cache_k1(x, z, a, eps, p, fp, stats, u, cval, work)
                 err = 0.0
                 for i in range(n_x):
                     # remainder N_x at y_{n+1} with the sub-step's frozen B, against k4
@@ -278,10 +288,13 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     continue
                 have_k1 = True
             best, arg = b1, a1
+            if have_k1:  # the margins at the new state, from cache_k1
+                best, arg = fold_margin(cval, best, arg)
         t += h
         if adaptive:
             h = min(h * fac, h_max)
-        best, arg = stage_margin(x, p, cval, best, arg)
+        if not have_k1 and t >= dt * (1.0 - 1e-12):  # the end state (else: the next start)
+            best, arg = stage_margin(x, p, cval, best, arg)
         finite = True
         for i in range(n_x):
             if not abs(x[i]) < FLOAT32_MAX:

@@ -156,13 +156,10 @@ def gravity(q1, q2, p):
 
 
 @njit_inline
-def _accel(x, tau1, tau2, p, out):
-    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included).
-
-    Returns ``(M11, M12, M22)/det(M)``'s pieces ``(m11, m12, m22, det)`` for reuse.
-    """
-    q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
-    s1, _, s2, c2, s12, _ = angles(q1, q2)
+def _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out):
+    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included),
+    given the angles' sines and cosines; returns ``(m11, m12, m22, det M)`` for reuse."""
+    w1, w2 = x[2], x[3]
     m11, m12, m22 = _mass(c2, p)
     hc = -p[_M] * p[_L] * p[_LC] * s2
     g1, g2 = _gravity(s1, s12, p)
@@ -174,6 +171,13 @@ def _accel(x, tau1, tau2, p, out):
     out[2] = (m22 * r1 - m12 * r2) / det
     out[3] = (m11 * r2 - m12 * r1) / det
     return m11, m12, m22, det
+
+
+@njit_inline
+def _accel(x, tau1, tau2, p, out):
+    """:func:`_accel_trig` at the angles of ``x``."""
+    s1, _, s2, c2, s12, _ = angles(x[0], x[1])
+    return _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out)
 
 
 @njit
@@ -239,19 +243,34 @@ def n_constraints(p):
     return 4 + int(p[_NOBS])
 
 
-@njit
-def constraint_values(x, p, out):
-    q1, q2 = x[0], x[1]
+@njit_inline
+def _constraint_values_trig(q1, q2, s1, c1, s12, c12, p, out):
     out[0] = q1 - p[_QMIN1]
     out[1] = p[_QMAX1] - q1
     out[2] = q2 - p[_QMIN2]
     out[3] = p[_QMAX2] - q2
-    px, py = end_effector(q1, q2, p)
+    l = p[_L]
+    px, py = l * (s1 + s12), -l * (c1 + c12)
     r2 = p[_RADIUS] * p[_RADIUS]
     for k in range(int(p[_NOBS])):
         dx = px - p[_C0 + 2 * k]
         dy = py - p[_C0 + 2 * k + 1]
         out[4 + k] = dx * dx + dy * dy - r2
+
+
+@njit
+def constraint_values(x, p, out):
+    s1, c1, _, _, s12, c12 = angles(x[0], x[1])
+    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, out)
+
+
+@njit
+def slow_constraints(x, z, u, p, out, cval):
+    """``slow`` and ``constraint_values`` at ``x`` from one evaluation of the angles."""
+    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
+    b, ki = p[_B], p[_KI]
+    _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], s1, s2, c2, s12, p, out)
+    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
 
 
 @njit
@@ -435,7 +454,7 @@ class ArmSystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
-        fast_in_mode=fast_in_mode,
+        fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
     )
     default_alpha: ClassVar[float] = 10.0
     default_eta: ClassVar[float] = 0.1

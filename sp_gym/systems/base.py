@@ -55,6 +55,10 @@ class SystemKernels:
         fast_in_mode: ``fast_in_mode(z, x, u, p, z_ref, out)``: :math:`g` continued smoothly in
             the mode of ``z_ref`` (no switching); used while locating a kink. Equal to ``fast``
             for systems without modes.
+        slow_constraints: ``slow_constraints(x, z, u, p, out, cval)``: ``slow`` and
+            ``constraint_values`` at one state in one call, with bit-identical results; the
+            integrator evaluates both at every stage, and a system can share their common work
+            (the arm's trigonometry) here.
     """
 
     slow: Callable[..., Any]
@@ -68,6 +72,7 @@ class SystemKernels:
     slow_jac_z: Callable[..., Any]
     switch_function: Callable[..., Any]
     fast_in_mode: Callable[..., Any]
+    slow_constraints: Callable[..., Any]
 
 
 def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:

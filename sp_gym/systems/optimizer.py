@@ -136,6 +136,12 @@ def constraint_values(x, p, out):
 
 
 @njit
+def slow_constraints(x, z, u, p, out, cval):
+    slow(x, z, u, p, out)
+    constraint_values(x, p, cval)
+
+
+@njit
 def constraints(x, p, out, grad):
     out[0] = x[0] - p[_LO]
     out[1] = p[_HI] - x[0]
@@ -199,7 +205,7 @@ class PlantOptimizerSystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
-        fast_in_mode=fast_in_mode,
+        fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
     )
     default_alpha: ClassVar[float] = 2.0
     default_eta: ClassVar[float] = 0.1

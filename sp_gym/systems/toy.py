@@ -66,6 +66,12 @@ def constraint_values(x, p, out):
 
 
 @njit
+def slow_constraints(x, z, u, p, out, cval):
+    slow(x, z, u, p, out)
+    constraint_values(x, p, cval)
+
+
+@njit
 def constraints(x, p, out, grad):
     out[0] = p[0] * p[0] - x[0] * x[0]
     grad[0, 0] = -2.0 * x[0]
@@ -106,7 +112,7 @@ class ToySystem(SlowFastSystem):
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
-        fast_in_mode=fast_in_mode,
+        fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
     )
     #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.
     default_alpha: ClassVar[float] = 1.0
