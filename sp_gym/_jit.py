@@ -32,8 +32,8 @@ except ImportError:  # pragma: no cover
 
 #: Kernels are compiled without numba's reference-counting runtime (NRT). With it, every array
 #: view and every array argument of a compiled call costs an atomic increment and decrement of
-#: the owner's reference count: about 1,500 atomic operations per arm control step, a quarter of
-#: the stepper's time. Without it views and calls are free; the price is that such a kernel
+#: the owner's reference count (perf put a quarter of the arm stepper's time on those two atomic
+#: instructions). Without it views and calls are free; the price is that such a kernel
 #: cannot allocate an array (numba refuses to compile one that does), which the hot path never
 #: needs. The few kernels that allocate use :func:`njit_alloc`.
 #: (Fused multiply-adds, ``fastmath={"contract"}``, were tried and left out: 3% faster, but the

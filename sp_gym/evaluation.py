@@ -288,6 +288,8 @@ def violation_rates(policy: Any, env_id: str, eps: Sequence[float], episodes: in
             for SB3 models and filters ``"none"``/closed-form, off for plain callables (which
             then receive one observation at a time) and with ``env_factory``. Both paths give
             the same numbers (tested).
+        **env_kwargs: passed to the env constructor; on the vector path also the vector env's
+            own ``workers=k`` (step the batch in ``k`` processes; identical numbers).
 
     Returns:
         One dict per ``eps``: ``eps, episodes, violations, violation_rate, ci_low, ci_high,

@@ -660,3 +660,17 @@ def test_a_dead_worker_raises_a_clear_error():
     with pytest.raises(RuntimeError, match="worker .* died"):
         venv.step(np.zeros((4, 1)))
     venv.close()
+
+
+def test_violation_rates_with_workers_match_one_process():
+    class ClippedPD:
+        def predict(self, obs, deterministic=True):
+            obs = np.atleast_2d(obs)
+            return np.clip(0.3 * (np.array([math.pi, 0.0]) - obs[:, :2]) - 0.1 * obs[:, 2:4],
+                           -1.0, 1.0), None
+
+    kw = {"max_episode_steps": 60}
+    one = violation_rates(ClippedPD(), ARM, [0.005, 0.03], 3, seed=5, **kw)
+    two = violation_rates(ClippedPD(), ARM, [0.005, 0.03], 3, seed=5, workers=2, **kw)
+    assert one == two
+    assert all(r["intervention_rate"] > 0 for r in one)  # the filter had work to do
