@@ -2,8 +2,8 @@
 
 Not imported directly. Each (system, feedback law) pair gets its own instance in which the free
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
-values), ``slow_cv`` (both at once), ``project``, ``jac_z``, ``switch``, ``barrier``, the
-feedback kernel ``fb``, the dimensions ``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and
+values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
+``jac_z``, ``switch``, ``barrier``, the feedback kernel ``fb``, the dimensions ``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and
 ``jit_inline`` and, from :mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``
 and the ``OUT_*`` offsets. A cacheable instance is
 a generated module file, so numba's on-disk cache works for it (closures are never cached).
@@ -43,8 +43,8 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
     xs, zs = work[8, :n_x], work[9, :n_z]
     xa, za = work[10, :n_x], work[11, :n_z]
     wz = work[12, :n_z]
-    if stiff:
-        jac_z(x, p, bmat)  # B frozen over the sub-step
+    if stiff and have_k1:
+        jac_z(x, p, bmat)  # B frozen over the sub-step (else: with the first stage)
     for s in range(4):
         # -- the stage state (xs, zs); wz collects the z-vector coupled through B ----------
         if s == 0:
@@ -97,7 +97,10 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
             fb(xs, zs, a, p, fp, u, stats)
             if not stiff:
                 z_eq(xs, u, p, zs)
-            slow_cv(xs, zs, u, p, kx, cval)
+            if stiff and s == 0:
+                slow_cv_jac(xs, zs, u, p, kx, cval, bmat)
+            else:
+                slow_cv(xs, zs, u, p, kx, cval)
             best, arg = fold_margin(cval, best, arg)
             if stiff:
                 if frozen:
@@ -189,6 +192,10 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     fac = 1.0
     while t < dt * (1.0 - 1e-12):
         h = min(h, dt - t)
+        if abs(h - h_max) <= 1e-12 * h_max:
+            # a last sub-step shortened only by the round-off of t (e.g. 8 x 0.01/8) keeps the
+            # full length and so the precomputed table (instead of new phi functions per step)
+            h = h_max
         if h == h_max:
             c = coef
         else:

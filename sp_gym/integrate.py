@@ -194,6 +194,7 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
         "slow": k.slow, "fast": k.fast, "z_eq": k.z_eq, "cvals": k.constraint_values,
         "project": k.project_fast, "jac_z": k.slow_jac_z, "switch": k.switch_function,
         "fast_mode": k.fast_in_mode, "slow_cv": k.slow_constraints,
+        "slow_cv_jac": k.slow_constraints_jac,
         "barrier": k.barrier, "fb": fb_kernel,
     }
     constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u}

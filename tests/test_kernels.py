@@ -98,3 +98,31 @@ def test_phi_functions_match_the_exact_series():
         got, want = phi1234(v), _phi_exact(v)
         np.testing.assert_allclose(got, want, rtol=3e-15 if abs(v) >= 2 else 5e-16, atol=0,
                                    err_msg=f"v={v}")
+
+
+@pytest.mark.parametrize("system_name", ["toy", "arm", "optimizer"])
+def test_fused_stage_kernels_equal_the_separate_ones_bit_for_bit(system_name):
+    """``slow_constraints`` and ``slow_constraints_jac`` (the integrator's per-stage calls) give
+    exactly ``slow``, ``constraint_values`` and ``slow_jac_z`` evaluated one by one."""
+    from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem
+
+    system = {"toy": ToySystem, "arm": ArmSystem, "optimizer": PlantOptimizerSystem}[system_name]()
+    k, p = system.kernels, system.params.pack()
+    rng = np.random.default_rng(7)
+    n_x, n_z, n_u, n_c = system.n_x, system.n_z, system.n_u, system.n_constraints
+    for _ in range(300):
+        x = rng.normal(0.0, 2.0, n_x)
+        z, u = rng.normal(0.0, 3.0, n_z), rng.normal(0.0, 10.0, n_u)
+        f, cv, B = np.empty(n_x), np.empty(n_c), np.empty((n_x, n_z))
+        k.slow(x, z, u, p, f)
+        k.constraint_values(x, p, cv)
+        k.slow_jac_z(x, p, B)
+        f1, cv1 = np.full(n_x, np.nan), np.full(n_c, np.nan)
+        k.slow_constraints(x, z, u, p, f1, cv1)
+        f2, cv2, B2 = np.full(n_x, np.nan), np.full(n_c, np.nan), np.full((n_x, n_z), np.nan)
+        k.slow_constraints_jac(x, z, u, p, f2, cv2, B2)
+        for got in (f1, f2):
+            np.testing.assert_array_equal(got, f)
+        for got in (cv1, cv2):
+            np.testing.assert_array_equal(got, cv)
+        np.testing.assert_array_equal(B2, B)

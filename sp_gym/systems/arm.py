@@ -274,6 +274,25 @@ def slow_constraints(x, z, u, p, out, cval):
 
 
 @njit
+def slow_constraints_jac(x, z, u, p, out, cval, B):
+    """:func:`slow_constraints` and :func:`slow_jac_z` at ``x`` from one mass matrix."""
+    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
+    b, ki = p[_B], p[_KI]
+    m11, m12, m22, det = _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3],
+                                     s1, s2, c2, s12, p, out)
+    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
+    k = ki / det
+    B[0, 0] = 0.0
+    B[0, 1] = 0.0
+    B[1, 0] = 0.0
+    B[1, 1] = 0.0
+    B[2, 0] = k * m22
+    B[2, 1] = -k * m12
+    B[3, 0] = -k * m12
+    B[3, 1] = k * m11
+
+
+@njit
 def constraints_q(q1, q2, p, val, grad, hess):
     """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
     l = p[_L]
@@ -455,6 +474,7 @@ class ArmSystem(SlowFastSystem):
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
         fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
+        slow_constraints_jac=slow_constraints_jac,
     )
     default_alpha: ClassVar[float] = 10.0
     default_eta: ClassVar[float] = 0.1

@@ -59,6 +59,10 @@ class SystemKernels:
             ``constraint_values`` at one state in one call, with bit-identical results; the
             integrator evaluates both at every stage, and a system can share their common work
             (the arm's trigonometry) here.
+        slow_constraints_jac: ``slow_constraints_jac(x, z, u, p, out, cval, B)``:
+            ``slow_constraints`` and ``slow_jac_z`` at one state, bit-identical; the integrator
+            calls it at the first stage of each sub-step, where ``B`` is frozen (the arm shares
+            its mass matrix).
     """
 
     slow: Callable[..., Any]
@@ -73,6 +77,7 @@ class SystemKernels:
     switch_function: Callable[..., Any]
     fast_in_mode: Callable[..., Any]
     slow_constraints: Callable[..., Any]
+    slow_constraints_jac: Callable[..., Any]
 
 
 def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:

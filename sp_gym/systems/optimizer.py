@@ -142,6 +142,13 @@ def slow_constraints(x, z, u, p, out, cval):
 
 
 @njit
+def slow_constraints_jac(x, z, u, p, out, cval, B):
+    slow(x, z, u, p, out)
+    constraint_values(x, p, cval)
+    slow_jac_z(x, p, B)
+
+
+@njit
 def constraints(x, p, out, grad):
     out[0] = x[0] - p[_LO]
     out[1] = p[_HI] - x[0]
@@ -206,6 +213,7 @@ class PlantOptimizerSystem(SlowFastSystem):
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
         fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
+        slow_constraints_jac=slow_constraints_jac,
     )
     default_alpha: ClassVar[float] = 2.0
     default_eta: ClassVar[float] = 0.1

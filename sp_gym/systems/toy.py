@@ -72,6 +72,13 @@ def slow_constraints(x, z, u, p, out, cval):
 
 
 @njit
+def slow_constraints_jac(x, z, u, p, out, cval, B):
+    slow(x, z, u, p, out)
+    constraint_values(x, p, cval)
+    slow_jac_z(x, p, B)
+
+
+@njit
 def constraints(x, p, out, grad):
     out[0] = p[0] * p[0] - x[0] * x[0]
     grad[0, 0] = -2.0 * x[0]
@@ -113,6 +120,7 @@ class ToySystem(SlowFastSystem):
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
         project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
         fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
+        slow_constraints_jac=slow_constraints_jac,
     )
     #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.
     default_alpha: ClassVar[float] = 1.0
