@@ -182,10 +182,13 @@ class ArmMotorEnv(SlowFastEnv):
 
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
-        e = y[:, :2] - self.q_target
-        e_sq = (e * e).sum(1)
+        # column arithmetic, as in _reward: numpy's reductions over an axis of length 2 cost
+        # more than the rest of the vector env's own work at N = 4096
+        e1, e2 = y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]
+        e_sq = e1 * e1 + e2 * e2
+        w1, w2, a1, a2 = y[:, 2], y[:, 3], a[:, 0], a[:, 1]
         return (self.target_bonus * np.exp(-e_sq * self._inv_2sigma_sq)
-                - (e_sq + self.w_omega * (y[:, 2:4] ** 2).sum(1) + self.w_action * (a * a).sum(1)))
+                - (e_sq + self.w_omega * (w1 * w1 + w2 * w2) + self.w_action * (a1 * a1 + a2 * a2)))
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)
