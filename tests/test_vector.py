@@ -654,7 +654,7 @@ def test_more_workers_than_envs():
 def test_a_dead_worker_raises_a_clear_error():
     venv = make_vec(TOY, 4, workers=2)
     venv.reset(seed=0)
-    proc = venv.unwrapped._pool._procs[1]
+    proc = venv.unwrapped._pool._procs[-1]
     proc.kill()
     proc.wait()
     with pytest.raises(RuntimeError, match="worker .* died"):

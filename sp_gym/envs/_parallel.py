@@ -5,8 +5,11 @@ threads ran 4-40x slower at times on the shared 2-core machines this suite is de
 parallelism is across *processes*: the batch arrays (states ``Y``, actions ``A``, per-env
 contexts ``CTX`` and the ``active`` mask) live in shared memory, and each worker process steps a
 contiguous slice of the envs with the same generated stepper (imported by name from the kernel
-cache, so it runs the very same machine code). Everything else (autoreset, rewards, ``info``)
-stays in the parent. A step costs two small pipe messages per worker on top of the compute.
+cache, so it runs the very same machine code). The parent process is one of the ``k`` workers:
+it steps the first slice itself while ``k - 1`` worker processes step the others, so no core
+waits idle for the slowest reply and one wake-up latency leaves the critical path. Everything
+else (autoreset, rewards, ``info``) stays in the parent. A step costs two small socket messages
+per worker process on top of the compute.
 """
 
 from __future__ import annotations
@@ -150,7 +153,8 @@ class ProcessBatchStepper:
     """Runs ``step_batch(Y, A, CTX, active)`` on ``workers`` slices of the envs in parallel.
 
     Args:
-        workers: number of worker processes (>= 2). Each is a fresh interpreter
+        workers: number of processes that step the batch (>= 2): this one (the first slice)
+            and ``workers - 1`` worker processes (the others). Each worker is a fresh interpreter
             (``python -m sp_gym.envs._parallel``) connected over a local socket with a random
             key: no state of the parent leaks into it, it is safe beside threads, and, unlike
             ``multiprocessing``'s spawn, it never re-imports the caller's ``__main__`` (no
@@ -158,7 +162,8 @@ class ProcessBatchStepper:
         num_envs: batch size; the envs are split into contiguous, near-equal slices.
 
     Use :meth:`array` to allocate the shared batch arrays, :meth:`bind` to hand the workers a
-    stepper (its ``"module:qualname"`` in the kernel cache) and the arrays, :meth:`step` to run
+    stepper (its ``"module:qualname"`` in the kernel cache, and the same stepper compiled in
+    this process) and the arrays, :meth:`step` to run
     one batched step, :meth:`close` to stop the workers and free the shared memory (also done
     when the object is collected).
     """
@@ -170,6 +175,8 @@ class ProcessBatchStepper:
         self.workers = workers
         edges = np.linspace(0, num_envs, workers + 1).round().astype(int)
         self._slices = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        self._local: Any = None  # (step_batch, views) of this process's slice, set by bind
+        self._arrays: dict[str, np.ndarray] = {}
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen[bytes]] = []
         self._blocks: dict[str, SharedMemory] = {}
@@ -183,7 +190,7 @@ class ProcessBatchStepper:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
         with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
             listener._listener._socket.settimeout(_START_TIMEOUT)  # type: ignore[attr-defined]
-            for _ in range(workers):
+            for _ in range(workers - 1):
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "sp_gym.envs._parallel", address],
                     stdin=subprocess.PIPE, env=env)
@@ -192,7 +199,7 @@ class ProcessBatchStepper:
                 proc.stdin.close()
                 self._procs.append(proc)
             try:
-                for _ in range(workers):
+                for _ in range(workers - 1):
                     self._conns.append(listener.accept())
                 by_pid = {proc.pid: proc for proc in self._procs}
                 self._procs[:] = [by_pid[conn.recv()] for conn in self._conns]
@@ -220,6 +227,7 @@ class ProcessBatchStepper:
         raw = (ctypes.c_char * nbytes).from_buffer(shm.buf)
         arr = np.frombuffer(raw, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
         arr[...] = 0
+        self._arrays[key] = arr
         self._specs[key] = (shm.name, tuple(shape), np.dtype(dtype).str)
         if old is not None:  # the workers map it until the next bind; POSIX keeps it valid
             try:
@@ -228,21 +236,30 @@ class ProcessBatchStepper:
                 pass
         return arr
 
-    def bind(self, ref: str) -> None:
-        """Hand every worker the stepper ``ref`` and the current shared arrays."""
+    def bind(self, ref: str, step_batch: Any) -> None:
+        """Hand every worker the stepper ``ref`` and the current shared arrays.
+
+        ``step_batch`` is the same stepper in this process, which steps the first slice.
+        """
         missing = [k for k in _ARRAYS if k not in self._blocks]
         assert not missing, f"allocate {missing} with array() first"
         spec = {k: self._specs[k] for k in _ARRAYS}
-        self._run("bind", [("bind", ref, spec, lo, hi) for lo, hi in self._slices])
+        lo, hi = self._slices[0]
+        self._local = None
+        self._run("bind", [("bind", ref, spec, a, b) for a, b in self._slices[1:]])
+        self._local = (step_batch, tuple(self._arrays[k][lo:hi] for k in _ARRAYS))
 
     def step(self) -> None:
         """One batched step of every env slice (blocks until all workers are done)."""
-        self._run("step", [("step",)] * self.workers)
+        assert self._local is not None, "bind() a stepper first"
+        self._run("step", [("step",)] * (self.workers - 1), local=self._local)
 
-    def _run(self, what: str, messages: list[tuple[Any, ...]]) -> None:
-        """Send one message to each worker and wait for every reply; raise on any failure.
+    def _run(self, what: str, messages: list[tuple[Any, ...]], local: Any = None) -> None:
+        """Send one message to each worker process, run ``local`` (this process's slice) while
+        they work, and wait for every reply; raise on any failure.
 
         After a failure the workers are stopped: the env that owns this stepper must be rebuilt.
+        Worker ``i`` (``1 <= i < workers``) steps slice ``i``; slice 0 is this process's.
         """
         errors = []
         sent = []
@@ -251,22 +268,32 @@ class ProcessBatchStepper:
                 conn.send(msg)
                 sent.append(i)
             except (OSError, ValueError):
-                errors.append(f"worker {i} died (exit code {self._procs[i].poll()})")
+                errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
+        local_error: BaseException | None = None
+        if local is not None:
+            try:
+                local[0](*local[1])
+            except BaseException as exc:  # the replies are collected first, then it is re-raised
+                local_error = exc
         for i in sent:
             conn = self._conns[i]
             try:
                 reply = conn.recv()
             except (EOFError, OSError):
-                errors.append(f"worker {i} died (exit code {self._procs[i].poll()})")
+                errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
                 continue
             if reply[0] != "ok":
-                errors.append(f"worker {i}:\n{reply[1]}")
+                errors.append(f"worker {i + 1}:\n{reply[1]}")
+        if local_error is not None:
+            raise local_error
         if errors:
             self.close()
             raise RuntimeError(f"sp_gym vector-env worker failed during {what}: " + "\n".join(errors))
 
     def close(self) -> None:
         """Stop the workers and free the shared memory (idempotent)."""
+        self._local = None  # drop this object's own views first, so the blocks can be unmapped
+        self._arrays.clear()
         self._finalizer()
 
 

@@ -53,9 +53,11 @@ class SlowFastVectorEnv(VectorEnv):
         max_episode_steps: truncation horizon (from the registration by default).
         eps: a scalar or ``num_envs`` values (``None``: the env's default).
         workers: processes that step the batch (default 1: in this process). With ``k > 1``
-            the envs are split into ``k`` contiguous slices stepped in parallel by worker
-            processes over shared memory (:mod:`sp_gym.envs._parallel`), with identical results;
-            the kernels themselves stay single-threaded. Call :meth:`close` to stop them.
+            the envs are split into ``k`` contiguous slices stepped in parallel, the first by
+            this process and the others by ``k - 1`` worker processes over shared memory
+            (:mod:`sp_gym.envs._parallel`), with identical results; the kernels themselves stay
+            single-threaded. One per core is the sensible maximum. Call :meth:`close` to stop
+            the workers.
         **kwargs: the single env's keyword arguments (validated by it).
     """
 
@@ -148,7 +150,7 @@ class SlowFastVectorEnv(VectorEnv):
                 shared = self._pool.array("CTX", ctx.shape)
                 shared[:] = ctx
                 ctx = shared
-                self._pool.bind(ref)
+                self._pool.bind(ref, batch)
                 self._pool_bound = True
         self.CTX = ctx
         o = self._out_offset = layout.offsets["out"]
