@@ -343,17 +343,20 @@ def step_ctx(y, a, ctx):
     w = int(ctx[15])
     x = y[:n_x]
     z = y[n_x:n_x + n_z]
-    coef = ctx[o_coef:o_coef + N_COEF * n_z].reshape((N_COEF, n_z))
+    # work, coef, bmat and lyap: consecutive row blocks of one (rows, w) block (see Layout)
+    r_coef, r_bmat, r_lyap = (o_coef - o_work) // w, (o_bmat - o_work) // w, (o_lyap - o_work) // w
+    mat = ctx[o_work:o_work + (r_lyap + n_z) * w].reshape((r_lyap + n_z, w))
+    work = mat[:r_coef]
+    coef = mat[r_coef:r_coef + N_COEF, :n_z]
+    bmat = mat[r_bmat:r_bmat + n_x, :n_z]
+    lyap = mat[r_lyap:r_lyap + n_z, :n_z]
     diag = ctx[o_diag:o_diag + n_z]
     p = ctx[o_p:o_p + n_p]
     fp = ctx[o_fp:o_fp + n_fp]
     out = ctx[o_out:o_out + OUT_U + n_u]
     stats = out[OUT_STATS:OUT_STATS + N_STATS]
     u = out[OUT_U:OUT_U + n_u]
-    work = ctx[o_work:o_work + (22 + N_COEF) * w].reshape((22 + N_COEF, w))
-    bmat = ctx[o_bmat:o_bmat + n_x * n_z].reshape((n_x, n_z))
     cval = ctx[o_cval:o_cval + n_c]
-    lyap = ctx[o_lyap:o_lyap + n_z * n_z].reshape((n_z, n_z))
     for i in range(N_STATS):
         stats[i] = 0.0
     adapt = ctx[16:19]

@@ -219,15 +219,21 @@ class Layout:
     Packing everything the compiled stepper needs into one array keeps the Python -> compiled
     call at three arguments (numba's dispatch cost grows with the argument count), and gives the
     vectorised envs a ``(N, size)`` array of per-env contexts for free.
+
+    The matrices (scratch ``work``, the ETD table ``coef``, ``bmat`` and the Lyapunov matrix
+    ``lyap``) are consecutive row blocks of one ``(rows, w)`` block, ``w = max(n_x, n_z, n_u)``
+    (each uses its leading columns), so the stepper makes its 2-D views with one reshape per
+    call instead of four (each reshape is a C call; about 1.5% of an arm step).
     """
 
     def __init__(self, system: SlowFastSystem, n_feedback_params: int) -> None:
         n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
-        self.w = max(n_x, n_z, n_u)
+        self.w = w = max(n_x, n_z, n_u)
         sizes = [
-            ("coef", N_COEF * n_z), ("diag", n_z), ("p", system.p.shape[0]),
-            ("fp", n_feedback_params), ("out", OUT_U + n_u), ("work", (22 + N_COEF) * self.w),
-            ("bmat", n_x * n_z), ("cval", system.n_constraints), ("lyap", n_z * n_z),
+            ("diag", n_z), ("p", system.p.shape[0]), ("fp", n_feedback_params),
+            ("out", OUT_U + n_u), ("cval", system.n_constraints),
+            # the row blocks, in this order (see step_ctx)
+            ("work", (22 + N_COEF) * w), ("coef", N_COEF * w), ("bmat", n_x * w), ("lyap", n_z * w),
         ]
         off = _HEADER
         self.offsets: dict[str, int] = {}
@@ -250,10 +256,11 @@ class Layout:
         ctx[o["diag"]:o["diag"] + system.n_z] = diag
         ctx[o["p"]:o["p"] + self.n_p] = system.p
         ctx[o["fp"]:o["fp"] + self.n_fp] = feedback_params
-        ctx[o["lyap"]:o["lyap"] + system.n_z ** 2] = np.asarray(system.lyapunov_P, float).ravel()
-        coef = np.empty((N_COEF, system.n_z))
+        n_z, w = system.n_z, self.w
+        lyap = ctx[o["lyap"]:o["lyap"] + n_z * w].reshape(n_z, w)
+        lyap[:, :n_z] = np.asarray(system.lyapunov_P, float)
+        coef = ctx[o["coef"]:o["coef"] + N_COEF * w].reshape(N_COEF, w)[:, :n_z]
         etd_coefficients(diag, eps, dt / n_sub, coef)
-        ctx[o["coef"]:o["coef"] + coef.size] = coef.ravel()
         return ctx
 
 
