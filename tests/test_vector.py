@@ -674,3 +674,25 @@ def test_violation_rates_with_workers_match_one_process():
     two = violation_rates(ClippedPD(), ARM, [0.005, 0.03], 3, seed=5, workers=2, **kw)
     assert one == two
     assert all(r["intervention_rate"] > 0 for r in one)  # the filter had work to do
+
+
+@pytest.mark.parametrize("value", ["-1", "soon", "nan", "inf"])
+def test_bad_worker_spin_setting_is_a_clear_error(monkeypatch, value):
+    monkeypatch.setenv("SP_GYM_WORKER_SPIN", value)
+    with pytest.raises(InvalidParameterError, match=f"SP_GYM_WORKER_SPIN.*{value}"):
+        make_vec(TOY, 2, workers=2)
+
+
+def test_workers_without_polling_give_the_same_results(monkeypatch):
+    actions = random_actions(make_vec(ARM, 4).single_action_space, 6, 4, seed=1)
+    runs = []
+    for spin in ("0", "0.002"):
+        monkeypatch.setenv("SP_GYM_WORKER_SPIN", spin)
+        venv = make_vec(ARM, 4, workers=2, eps=np.array([1e-3, 5e-3, 0.0, 0.02]))
+        try:
+            runs.append(_rollout(venv, actions, seed=2)[0])
+        finally:
+            venv.close()
+    runs.append(_rollout(make_vec(ARM, 4, eps=np.array([1e-3, 5e-3, 0.0, 0.02])), actions, seed=2)[0])
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])

@@ -10,15 +10,26 @@ it steps the first slice itself while ``k - 1`` worker processes step the others
 waits idle for the slowest reply and one wake-up latency leaves the critical path. Everything
 else (autoreset, rewards, ``info``) stays in the parent. A step costs two small socket messages
 per worker process on top of the compute.
+
+**Waiting.** Between steps a worker polls its socket for up to ``SP_GYM_WORKER_SPIN`` seconds
+(environment variable, default ``0.002``; ``0`` turns it off) before it blocks, and the parent
+polls likewise for the replies. A blocked worker woken by the parent was often placed by the
+scheduler on the parent's own core while the parent went on computing its slice, and the two
+then shared one core for milliseconds: here the parent's slice ran at 60% speed in about half
+of all steps. Polling keeps each process on its core while steps follow each other closely
+(sweeps, evaluation, benchmarks) and costs at most the spin time of an otherwise idle core per
+step when they do not (e.g. a slow policy in between).
 """
 
 from __future__ import annotations
 
 import ctypes
+import math
 import os
 import subprocess
 import sys
 import tempfile
+import time
 import traceback
 import weakref
 from multiprocessing.connection import Client, Connection, Listener
@@ -28,8 +39,32 @@ from typing import Any
 
 import numpy as np
 
+from sp_gym.errors import InvalidParameterError
+
 _ARRAYS = ("Y", "A", "CTX", "active")
 _START_TIMEOUT = 120.0  # seconds for a worker interpreter to start and connect
+
+
+def _spin_seconds() -> float:
+    """``SP_GYM_WORKER_SPIN``: seconds to poll before blocking (see the module docstring)."""
+    raw = os.environ.get("SP_GYM_WORKER_SPIN", "0.002")
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0.0):
+        raise InvalidParameterError(
+            f"the environment variable SP_GYM_WORKER_SPIN must be a finite number of seconds "
+            f">= 0 (e.g. 0.002, or 0 to block at once), got {raw!r}")
+    return value
+
+
+def _poll(conn: Connection, seconds: float) -> None:
+    """Poll ``conn`` for up to ``seconds`` (return early when a message is there)."""
+    if seconds > 0.0:
+        end = time.perf_counter() + seconds
+        while not conn.poll(0) and time.perf_counter() < end:
+            pass
 
 
 def _attach_untracked(name: str) -> SharedMemory:
@@ -64,8 +99,10 @@ def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child p
     blocks: list[SharedMemory] = []
     step_batch = None
     views: tuple[np.ndarray, ...] = ()
+    spin = _spin_seconds()
     while True:
         try:
+            _poll(conn, spin)
             msg = conn.recv()
         except EOFError:
             break
@@ -177,6 +214,7 @@ class ProcessBatchStepper:
         self._slices = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
         self._local: Any = None  # (step_batch, views) of this process's slice, set by bind
         self._arrays: dict[str, np.ndarray] = {}
+        self._spin = _spin_seconds()  # checked here, so that a bad value fails in this process
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen[bytes]] = []
         self._blocks: dict[str, SharedMemory] = {}
@@ -278,6 +316,7 @@ class ProcessBatchStepper:
         for i in sent:
             conn = self._conns[i]
             try:
+                _poll(conn, self._spin)
                 reply = conn.recv()
             except (EOFError, OSError):
                 errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
