@@ -27,6 +27,9 @@ from sp_gym.systems.arm import pd_voltage
 from sp_gym.wrappers import CBFSafetyFilter
 
 RNG = np.random.default_rng(0)
+#: Vector-env repeats run VECTOR_STEPS * n / N steps (about 0.5 s at N = 4096): the host's load
+#: on these shared machines changes over seconds, and short repeats sampled single slow spells.
+VECTOR_STEPS = 100
 
 
 def time_loop(fn: Callable[[int], None], n: int, repeats: int) -> float:
@@ -38,6 +41,16 @@ def time_loop(fn: Callable[[int], None], n: int, repeats: int) -> float:
             fn(i)
         out.append((time.perf_counter() - t) / n)
     return statistics.median(out)
+
+
+def time_interleaved(loops: dict[str, tuple[Callable[[int], None], int]], repeats: int) -> dict[str, float]:
+    """:func:`time_loop` for several loops ``{name: (fn, n)}``, their repeats interleaved
+    (round robin), so that a slow spell of the shared host hits all of them alike."""
+    times: dict[str, list[float]] = {name: [] for name in loops}
+    for _ in range(repeats):
+        for name, (fn, n) in loops.items():
+            times[name].append(time_loop(fn, n, 1))
+    return {name: statistics.median(ts) for name, ts in times.items()}
 
 
 def env_stepper(env: gym.Env, actions: np.ndarray) -> Callable[[int], None]:
@@ -175,12 +188,13 @@ def main() -> None:
 
     # -- cost of a control step as eps shrinks ---------------------------------------------------
     print("== ArmMotor-v0 step cost vs eps (integrator only, hold, random actions)")
-    base_t = None
-    for eps in (1e-1, 1e-2, 1e-3, 1e-4):
-        it = Integrator(arm, eps, 0.01, 6)
+    eps_its = {eps: Integrator(arm, eps, 0.01, 6) for eps in (1e-1, 1e-2, 1e-3, 1e-4)}
+    for it in eps_its.values():
         it.step(arm_acts[0])
-        t = time_loop(step_it(it), n, reps)
-        base_t = base_t or t
+    eps_t = time_interleaved({str(e): (step_it(it), n) for e, it in eps_its.items()}, 2 * reps)
+    base_t = eps_t[str(1e-1)]
+    for eps, it in eps_its.items():
+        t = eps_t[str(eps)]
         add(f"eps={eps:g}: step cost / eps=0.1 step cost", f"{t / base_t:.2f}",
             f"{t * 1e6:.2f} us, {it.n_sub} sub-steps")
 
@@ -191,34 +205,30 @@ def main() -> None:
     sync.reset(seed=0)
     sync_acts = RNG.uniform(-60, 60, (16, 2)).astype(np.float32)
     sync.step(sync_acts)
-    k = max(n // 16, 20)
-    t_sync = time_loop(lambda i: sync.step(sync_acts), k, reps)
-    sync_rate = 16 / t_sync
-    add("SyncVectorEnv(16 x ArmMotor-v0)", f"{sync_rate:,.0f}/s", "baseline")
+    loops: dict[str, tuple[Callable[[int], None], int]] = {
+        "sync": (lambda i: sync.step(sync_acts), max(n // 4, 20))}
     sizes = (16, 1024, 4096) if args.quick else (16, 1024, 4096, 16384)
-    for size in sizes:
-        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size,
+    configs = [(size, 1) for size in sizes]
+    # the same batch split over two processes (one per core here)
+    configs += [(size, 2) for size in ((4096,) if args.quick else (4096, 16384))]
+    venvs = []
+    for size, workers in configs:
+        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size, workers=workers,
                             vectorization_mode="vector_entry_point", eps=1e-3)
         venv.reset(seed=0)
         acts = RNG.uniform(-60, 60, (size, 2))
         venv.step(acts)
-        steps = max(3, (20 * n) // size)
-        t = time_loop(lambda i: venv.step(acts), steps, 1 if size > 4096 else reps)
-        rate = size / t
-        add(f"native vector env, N={size}", f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
-        venv.close()
-    # the same batch split over worker processes (one per core here)
-    for size in (4096,) if args.quick else (4096, 16384):
-        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size, workers=2,
-                            vectorization_mode="vector_entry_point", eps=1e-3)
-        venv.reset(seed=0)
-        acts = RNG.uniform(-60, 60, (size, 2))
-        venv.step(acts)
-        steps = max(3, (20 * n) // size)
-        t = time_loop(lambda i: venv.step(acts), steps, 1 if size > 4096 else reps)
-        rate = size / t
-        add(f"native vector env, N={size}, workers=2", f"{rate:,.0f}/s",
-            f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+        venvs.append(venv)
+        loops[f"{size}/{workers}"] = ((lambda v, a: lambda i: v.step(a))(venv, acts),
+                                      max(5, min(2000, (VECTOR_STEPS * n) // size)))
+    vec_t = time_interleaved(loops, reps)
+    sync_rate = 16 / vec_t["sync"]
+    add("SyncVectorEnv(16 x ArmMotor-v0)", f"{sync_rate:,.0f}/s", "baseline")
+    for size, workers in configs:
+        rate = size / vec_t[f"{size}/{workers}"]
+        name = f"native vector env, N={size}" + (f", workers={workers}" if workers > 1 else "")
+        add(name, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+    for venv in venvs:
         venv.close()
 
     lines = [
