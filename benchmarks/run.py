@@ -110,11 +110,12 @@ def main() -> None:
         time_loop(fns[name], 50, 1)  # warm-up (compilation)
     time_loop(pend_fn, 50, 1)
     print("== single step vs gymnasium Pendulum-v1 (gym.make defaults, pre-sampled actions)")
-    t_pend = time_loop(pend_fn, n, reps)
+    single_t = time_interleaved({"pendulum": (pend_fn, n), **{k: (fn, n) for k, fn in fns.items()}},
+                                reps)
+    t_pend = single_t["pendulum"]
     add("Pendulum-v1 step", f"{t_pend * 1e6:.2f} us", "baseline")
-    for name, fn in fns.items():
-        t = time_loop(fn, n, reps)
-        t_pend = time_loop(pend_fn, n, reps)
+    for name in fns:
+        t = single_t[name]
         add(f"{name} step / Pendulum-v1 step", f"{t / t_pend:.3f}", f"{t * 1e6:.2f} us")
 
     # -- filtered vs unfiltered ----------------------------------------------------------------
@@ -131,12 +132,12 @@ def main() -> None:
                                                   method=method))
         time_loop(f_rand, 50, 1)
         time_loop(f_pd, 50, 1)
-        t_f = time_loop(f_rand, n, reps)
-        t_r = time_loop(raw_fn, n, reps)
+        ft = time_interleaved({"f_rand": (f_rand, n), "r_rand": (raw_fn, n),
+                               "f_pd": (f_pd, n), "r_pd": (raw_pd, n)}, reps)
+        t_f, t_r = ft["f_rand"], ft["r_rand"]
         add(f"filtered/unfiltered, {method}, random actions U[-60,60]", f"{t_f / t_r:.2f}",
             f"{t_f * 1e6:.1f} vs {t_r * 1e6:.1f} us")
-        t_f = time_loop(f_pd, n, reps)
-        t_r = time_loop(raw_pd, n, reps)
+        t_f, t_r = ft["f_pd"], ft["r_pd"]
         add(f"filtered/unfiltered, {method}, paper's PD nominal", f"{t_f / t_r:.2f}",
             f"{t_f * 1e6:.1f} vs {t_r * 1e6:.1f} us")
     # the same stepper with fixed sub-steps (no adaptation): isolates the filter's own cost
@@ -154,8 +155,8 @@ def main() -> None:
             it.step(arm_acts[i % n])
         return fn
 
-    t_f = time_loop(step_it(it_f), n, reps)
-    t_h = time_loop(step_it(it_h), n, reps)
+    it_t = time_interleaved({"f": (step_it(it_f), n), "h": (step_it(it_h), n)}, reps)
+    t_f, t_h = it_t["f"], it_t["h"]
     add("integrator only, qp at every stage / hold, fixed 6 sub-steps", f"{t_f / t_h:.2f}",
         f"{t_f * 1e6:.2f} vs {t_h * 1e6:.2f} us")
 
