@@ -659,6 +659,8 @@ def test_a_dead_worker_raises_a_clear_error():
     proc.wait()
     with pytest.raises(RuntimeError, match="worker .* died"):
         venv.step(np.zeros((4, 1)))
+    with pytest.raises(RuntimeError, match="workers are stopped.*build a new vector env"):
+        venv.step(np.zeros((4, 1)))
     venv.close()
 
 

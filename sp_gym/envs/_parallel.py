@@ -15,8 +15,8 @@ per worker process on top of the compute.
 (environment variable, default ``0.002``; ``0`` turns it off) before it blocks, and the parent
 polls likewise for the replies. A blocked worker woken by the parent was often placed by the
 scheduler on the parent's own core while the parent went on computing its slice, and the two
-then shared one core for milliseconds: here the parent's slice ran at 60% speed in about half
-of all steps. Polling keeps each process on its core while steps follow each other closely
+then shared one core for milliseconds: here the parent's slice ran at about 60% speed in up to
+half of all steps. Polling keeps each process on its core while steps follow each other closely
 (sweeps, evaluation, benchmarks) and costs at most the spin time of an otherwise idle core per
 step when they do not (e.g. a slow policy in between).
 """
@@ -104,7 +104,7 @@ def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child p
         try:
             _poll(conn, spin)
             msg = conn.recv()
-        except EOFError:
+        except (EOFError, OSError):  # the parent has gone
             break
         try:
             if msg[0] == "step":
@@ -289,7 +289,9 @@ class ProcessBatchStepper:
 
     def step(self) -> None:
         """One batched step of every env slice (blocks until all workers are done)."""
-        assert self._local is not None, "bind() a stepper first"
+        if self._local is None:
+            raise RuntimeError("sp_gym vector-env workers are stopped (closed, or after a failure); "
+                               "build a new vector env")
         self._run("step", [("step",)] * (self.workers - 1), local=self._local)
 
     def _run(self, what: str, messages: list[tuple[Any, ...]], local: Any = None) -> None:
