@@ -200,18 +200,24 @@ def z_eq(x, u, p, out):
     out[1] = (u[1] - kw * x[3]) / r
 
 
+@njit_inline
+def _input_block(k, m11, m12, m22, out):
+    """``out = [[0, 0], [0, 0], k adj(M)]``: ``k M^{-1} det M`` in the velocity rows, the shape
+    of both ``B = df/dI`` and the reduced model's ``G = df/dV``."""
+    out[0, 0] = 0.0
+    out[0, 1] = 0.0
+    out[1, 0] = 0.0
+    out[1, 1] = 0.0
+    out[2, 0] = k * m22
+    out[2, 1] = -k * m12
+    out[3, 0] = -k * m12
+    out[3, 1] = k * m11
+
+
 @njit
 def slow_jac_z(x, p, B):
     m11, m12, m22 = mass_matrix(x[1], p)
-    k = p[_KI] / (m11 * m22 - m12 * m12)
-    B[0, 0] = 0.0
-    B[0, 1] = 0.0
-    B[1, 0] = 0.0
-    B[1, 1] = 0.0
-    B[2, 0] = k * m22
-    B[2, 1] = -k * m12
-    B[3, 0] = -k * m12
-    B[3, 1] = k * m11
+    _input_block(p[_KI] / (m11 * m22 - m12 * m12), m11, m12, m22, B)
 
 
 @njit
@@ -219,15 +225,7 @@ def reduced_affine(x, p, f0, G):
     bf = p[_B] + p[_KI] * p[_KW] / p[_R]
     m11, m12, m22, det = _accel(x, -bf * x[2], -bf * x[3], p, f0)
     # G = (df/dI) dI_eq/dV = B R^-1, B = slow_jac_z
-    k = p[_KI] / (p[_R] * det)
-    G[0, 0] = 0.0
-    G[0, 1] = 0.0
-    G[1, 0] = 0.0
-    G[1, 1] = 0.0
-    G[2, 0] = k * m22
-    G[2, 1] = -k * m12
-    G[3, 0] = -k * m12
-    G[3, 1] = k * m11
+    _input_block(p[_KI] / (p[_R] * det), m11, m12, m22, G)
 
 
 @njit_inline
@@ -281,15 +279,7 @@ def slow_constraints_jac(x, z, u, p, out, cval, B):
     m11, m12, m22, det = _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3],
                                      s1, s2, c2, s12, p, out)
     _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
-    k = ki / det
-    B[0, 0] = 0.0
-    B[0, 1] = 0.0
-    B[1, 0] = 0.0
-    B[1, 1] = 0.0
-    B[2, 0] = k * m22
-    B[2, 1] = -k * m12
-    B[3, 0] = -k * m12
-    B[3, 1] = k * m11
+    _input_block(ki / det, m11, m12, m22, B)
 
 
 @njit
