@@ -262,24 +262,28 @@ def constraint_values(x, p, out):
     _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, out)
 
 
+@njit_inline
+def _slow_and_constraints(x, z, p, out, cval):
+    """``slow`` into ``out`` and ``constraint_values`` into ``cval`` from one evaluation of the
+    angles; returns ``(m11, m12, m22, det M)``."""
+    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
+    b, ki = p[_B], p[_KI]
+    mass = _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], s1, s2, c2, s12, p, out)
+    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
+    return mass
+
+
 @njit
 def slow_constraints(x, z, u, p, out, cval):
     """``slow`` and ``constraint_values`` at ``x`` from one evaluation of the angles."""
-    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
-    b, ki = p[_B], p[_KI]
-    _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], s1, s2, c2, s12, p, out)
-    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
+    _slow_and_constraints(x, z, p, out, cval)
 
 
 @njit
 def slow_constraints_jac(x, z, u, p, out, cval, B):
     """:func:`slow_constraints` and :func:`slow_jac_z` at ``x`` from one mass matrix."""
-    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
-    b, ki = p[_B], p[_KI]
-    m11, m12, m22, det = _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3],
-                                     s1, s2, c2, s12, p, out)
-    _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
-    _input_block(ki / det, m11, m12, m22, B)
+    m11, m12, m22, det = _slow_and_constraints(x, z, p, out, cval)
+    _input_block(p[_KI] / det, m11, m12, m22, B)
 
 
 @njit
