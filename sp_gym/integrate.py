@@ -114,19 +114,31 @@ def etd_coefficients(diag, eps, h, out):
 
 #: Sub-steps per unit of ``h * explicit_rate / eps``.
 EXPLICIT_STEPS_PER_UNIT_RATE = 40.0
-
-
 def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> int:
-    """Sub-steps per control step: ``minimum``, raised where the explicit part is stiff.
+    """Sub-steps per control step: ``minimum``, raised where the fast part is stiff.
 
-    The remainder of the fast dynamics that is integrated explicitly has rate at most
-    ``system.explicit_rate / eps``; we keep ``h * rate <= 1/40``, which holds the error of the
-    explicit part near 1e-7 per unit time (measured against the event-based reference solution).
+    Two raises, both measured against the reference solutions (DESIGN 3, 1e-6 relative after
+    1 s):
+
+    * **Order reduction.** Where the sub-step ``h = dt / minimum`` is longer than
+      ``system.stiff_substep_ratio`` fast time constants (``h * max|D| / eps`` above it), ETDRK4
+      loses order: the first stage's fast state lags (it is slaved to the sub-step's start) and the
+      explicit coupling of the slow state into the fast remainder is resolved only polynomially
+      across the fast transient after an input jump. The error then peaks where the fast time
+      constant is a few times shorter than ``h`` (about 1e-4 <= eps <= 1e-3 for the arm at the
+      defaults), and ``minimum`` is multiplied by ``system.stiff_substep_factor`` there.
+    * **Explicit stiffness.** The remainder of the fast dynamics that is integrated explicitly
+      has rate at most ``system.explicit_rate / eps``; we keep ``h * rate <= 1/40``, which holds
+      the error of the explicit part near 1e-7 per unit time.
     """
     n = int(minimum)
-    rate = system.explicit_rate
-    if eps > 0.0 and rate > 0.0:
-        n = max(n, math.ceil(dt * rate * EXPLICIT_STEPS_PER_UNIT_RATE / eps - 1e-9))
+    if eps > 0.0:
+        d_max = float(np.max(np.abs(system.fast_diag)))
+        if dt / n * d_max / eps > system.stiff_substep_ratio:
+            n = max(n, math.ceil(n * system.stiff_substep_factor - 1e-9))
+        rate = system.explicit_rate
+        if rate > 0.0:
+            n = max(n, math.ceil(dt * rate * EXPLICIT_STEPS_PER_UNIT_RATE / eps - 1e-9))
     return n
 
 

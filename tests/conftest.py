@@ -69,7 +69,7 @@ class AccuracyCase:
 
 CASES: dict[str, AccuracyCase] = {
     # voltages in [-20, 20] V from rest slightly off the joint limit
-    "arm": AccuracyCase("arm", "sp_gym/ArmMotor-v0", 6, (0.3, 0.1, 0.0, 0.0, 0.0, 0.0),
+    "arm": AccuracyCase("arm", "sp_gym/ArmMotor-v0", 5, (0.3, 0.1, 0.0, 0.0, 0.0, 0.0),
                         -20.0, 20.0, 0),
     "toy": AccuracyCase("toy", "sp_gym/Toy-v0", 2, (0.2, 0.1), -1.0, 1.0, 0),
     # pi_des in [-6, 2] from x = 0.3 (near the lower bound): the CBF constraint, and so the

@@ -1,7 +1,8 @@
 """Accuracy of sp_gym.integrate against the independent reference (DESIGN 3).
 
 The key acceptance: after 1 s of a fixed piecewise-constant input sequence, the package's
-``Integrator`` with the env defaults (dt = 0.01; arm 4, toy 2, plant 2 sub-steps) agrees with
+``Integrator`` with the env defaults (dt = 0.01; minimal sub-steps arm 5, toy 2, plant 2, raised by ``n_substeps`` for small
+eps) agrees with
 ``reference_models.rollout`` (Radau, rtol 1e-10, atol 1e-12; the plant's projected flow and the
 reduced plant's QP switch integrated mode by mode with events) to 1e-6 relative, for every
 system and eps in {1e-4, 1e-3, 1e-2, 1e-1}, and for eps = 0 (the reduced model).
@@ -22,8 +23,8 @@ import pytest
 from scipy.linalg import expm
 
 import sp_gym  # noqa: F401  (registers the envs)
-from sp_gym.integrate import HOLD, Integrator, python_feedback
-from sp_gym.systems import PlantOptimizerSystem, ToySystem
+from sp_gym.integrate import HOLD, Integrator, n_substeps, python_feedback
+from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem
 
 EPS_FULL = [1e-4, 1e-3, 1e-2, 1e-1]
 SYSTEMS = ["arm", "toy", "plant"]
@@ -197,3 +198,57 @@ def test_other_sequences_after_one_second(name, eps, seed, cases, reference, rel
     ref, _ = reference(case, eps, seed=seed, hold=10)
     it, _ = _run_integrator(case, eps, case.actions(seed=seed, hold=10))
     assert relerr(it.y, ref[-1]) <= TOL
+
+
+# --------------------------------------------------------------------------------------------
+# ETDRK4's order reduction where the fast time constant is a few times shorter than the sub-step
+# --------------------------------------------------------------------------------------------
+
+
+class _ArmWithoutRaise(ArmSystem):
+    stiff_substep_factor = 1.0  # type: ignore[assignment]
+
+
+class _ToyWithoutRaise(ToySystem):
+    stiff_substep_factor = 1.0  # type: ignore[assignment]
+
+
+def test_substeps_are_doubled_where_the_fast_part_is_stiff_on_the_substep_scale():
+    arm, toy, plant = ArmSystem(), ToySystem(), PlantOptimizerSystem()
+    # arm: h R / eps > 1.25 with h = 0.01 / 5, i.e. eps < 9.6e-4
+    assert [n_substeps(arm, e, 0.01, 5) for e in (0.0, 1.0, 5e-3, 1e-3, 9.7e-4)] == [5] * 5
+    assert [n_substeps(arm, e, 0.01, 5) for e in (9.5e-4, 1e-4, 1e-6)] == [10] * 3
+    assert n_substeps(arm, 1e-4, 0.01, 8) == 16  # the factor applies to the caller's minimum
+    assert n_substeps(arm, 1e-4, 0.02, 5) == 10
+    # toy: h / eps > 0.5 with h = 0.01 / 2, i.e. eps < 1e-2
+    assert [n_substeps(toy, e, 0.01, 2) for e in (0.1, 1e-2, 9e-3, 1e-4)] == [2, 2, 4, 4]
+    # plant: no order-reduction raise (factor 1); its explicit-rate raise is unchanged
+    for e in (1.0, 1e-1, 1e-3):
+        assert n_substeps(plant, e, 0.01, 2) == max(
+            2, math.ceil(0.01 * plant.explicit_rate * 40.0 / e - 1e-9))
+    # the single env and the vector env use the rule
+    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-4).unwrapped._integrator.n_sub == 10
+    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-3).unwrapped._integrator.n_sub == 5
+
+
+@pytest.mark.parametrize(
+    ("name", "eps", "seed", "hold"),
+    [("arm", 1e-4, 1, 2), ("arm", 3e-4, 13, 2), ("arm", 1e-3, 13, 2), ("toy", 5e-3, 8, 1)],
+)
+def test_order_reduction_band_after_one_second(name, eps, seed, hold, cases, reference, relerr):
+    """The acceptance where ETDRK4 loses order, on the worst of 20 sequences found (20 ms pieces
+    for the arm, a jump every step for the toy), and the raise is what makes it pass."""
+    case = cases[name]
+    ref, _ = reference(case, eps, seed=seed, hold=hold)
+    actions = case.actions(seed=seed, hold=hold)
+    it, _ = _run_integrator(case, eps, actions)
+    assert relerr(it.y, ref[-1]) <= TOL
+    if it.n_sub > case.substeps:
+        # without the raise the same sequence misses the acceptance
+        bare = Integrator({"arm": _ArmWithoutRaise, "toy": _ToyWithoutRaise}[name](), eps, 0.01,
+                          case.substeps)
+        assert bare.n_sub == case.substeps
+        bare.y[:] = case.y0
+        for a in actions:
+            assert bare.step(np.ascontiguousarray(a, dtype=np.float64))
+        assert relerr(bare.y, ref[-1]) > TOL

@@ -92,7 +92,9 @@ class ArmMotorEnv(SlowFastEnv):
     |-----------------|----------------|--------------------------------------------------------|
     | ``eps``         | ``0.005``      | inductance L (H); ``0`` = reduced model                |
     | ``dt``          | ``0.01``       | control period (s)                                     |
-    | ``substeps``    | ``6``          | ETDRK4 sub-steps per control period                    |
+    | ``substeps``    | ``5``          | minimal ETDRK4 sub-steps per control period; doubled   |
+    |                 |                | where the sub-step exceeds 1.25 motor time constants   |
+    |                 |                | (eps < 9.6e-4 at the defaults; DESIGN 3)               |
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
     | ``init_noise``  | ``0.01``       | width of the initial angle noise, or ``(n1, n2)`` (rad) |
     | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
@@ -117,7 +119,7 @@ class ArmMotorEnv(SlowFastEnv):
         self,
         eps: float = 0.005,
         dt: float = 0.01,
-        substeps: int = 6,
+        substeps: int = 5,
         q_target: Any = (math.pi, 0.0),
         init_noise: float = 0.01,
         reward_weights: Any = (0.5, 1e-3),

@@ -56,7 +56,8 @@ class ToyEnv(SlowFastEnv):
     |-----------------|---------|--------------------------------------------------|
     | ``eps``         | ``0.1`` | timescale of z; ``0`` = reduced model           |
     | ``dt``          | ``0.01``| control period                                   |
-    | ``substeps``    | ``2``   | ETDRK4 sub-steps per control period              |
+    | ``substeps``    | ``2``   | minimal ETDRK4 sub-steps per control period;     |
+    |                 |         | doubled where ``dt / substeps > eps / 2``        |
     | ``x_target``    | ``1.5`` | target of the task reward                        |
     | ``init_range``  | ``0.5`` | half-width of the initial x distribution         |
     | ``violation_tol`` | ``1e-6`` | a violation is ``hbar < -violation_tol``      |

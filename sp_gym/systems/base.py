@@ -135,6 +135,10 @@ class SlowFastSystem:
             that the exponential integrator treats exactly (``g = D z + rest``).
         explicit_rate: a bound on the rate (times :math:`1/\\epsilon`) of the part of ``g`` that is
             integrated explicitly; it sets the minimal number of sub-steps for small ``eps``.
+        stiff_substep_ratio, stiff_substep_factor: where a minimal sub-step is longer than
+            ``stiff_substep_ratio`` fast time constants (``h max|D| / eps`` above it), the
+            sub-steps are multiplied by ``stiff_substep_factor`` (ETDRK4's order reduction,
+            :func:`sp_gym.integrate.n_substeps`); both measured per system.
     """
 
     name: ClassVar[str] = ""
@@ -157,6 +161,14 @@ class SlowFastSystem:
     @property
     def explicit_rate(self) -> float:
         return 0.0
+
+    @property
+    def stiff_substep_ratio(self) -> float:
+        return 1.25
+
+    @property
+    def stiff_substep_factor(self) -> float:
+        return 1.0
 
     @property
     def n_constraints(self) -> int:

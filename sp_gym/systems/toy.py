@@ -137,3 +137,16 @@ class ToySystem(SlowFastSystem):
     @property
     def fast_diag(self) -> np.ndarray:
         return np.array([-1.0])
+
+    @property
+    def stiff_substep_ratio(self) -> float:
+        """The toy's order reduction starts earlier than the arm's: at ``h / eps = 1`` (eps = 5e-3,
+        2 sub-steps) it left 1.3e-6 relative error after 1 s; at 0.5 (eps = 1e-2) 4.2e-7."""
+        return 0.5
+
+    @property
+    def stiff_substep_factor(self) -> float:
+        """Twice the sub-steps where ``h / eps > 0.5``: there ETDRK4's order reduction left up
+        to 3.5e-6 relative error after 1 s at the minimal 2 sub-steps (eps = 3e-3; 20 input
+        sequences against a 400-sub-step solution), 2.1e-7 with 4."""
+        return 2.0
