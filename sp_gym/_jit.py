@@ -134,7 +134,9 @@ def njit_inline(func: F) -> F:
 
     For tiny scalar helpers called in inner loops: a non-inlined call costs more than the helper
     itself (e.g. the arm barrier takes 220 ns with a called ``soft_min_update``, 90 ns with it
-    inlined). Kept to small helpers, since inlining whole kernels multiplies compile time.
+    inlined). Whole kernels only where it pays for their compile time: the stepper's sub-step
+    and the arm's per-stage ``slow_constraints`` are inlined (arm step 1.46 -> 1.23 us, first
+    compile of a stepper about 16 -> 32 s, cached on disk afterwards).
     """
     if _numba is None:
         return func

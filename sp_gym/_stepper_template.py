@@ -28,15 +28,19 @@ def stage_margin(xs, p, cval, best, arg):
     return fold_margin(cval, best, arg)
 
 
-@jit
-def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
+@jit_inline
+def substep_inline(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
             have_k1, frozen, z_ref):
     """One ETDRK4 sub-step of length ``h`` in place; the final ``z`` is *not* projected.
+
+    Inlined into :func:`step`'s main path: a numba call passes every array as a struct of about
+    seven words on the stack, and the five calls per step cost about 9% of the arm's step.
 
     With ``have_k1`` the first stage reuses the feedback and full derivatives cached at
     ``(x, z)`` in work rows 18-20 (first same as last).
     """
     stiff = eps > 0.0
+    inv_eps = 1.0 / eps if stiff else 0.0
     f1c, g1c, u1c = work[18, :n_x], work[19, :n_z], work[20, :n_u]
     kx1, kx2, kx3, kx4 = work[0, :n_x], work[1, :n_x], work[2, :n_x], work[3, :n_x]
     kz1, kz2, kz3, kz4 = work[4, :n_z], work[5, :n_z], work[6, :n_z], work[7, :n_z]
@@ -114,7 +118,7 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
                     acc += bmat[i, j] * zs[j]
                 kx[i] -= acc
             for i in range(n_z):
-                kz[i] = (kz[i] - diag[i] * zs[i]) / eps
+                kz[i] = (kz[i] - diag[i] * zs[i]) * inv_eps
     # -- combine ---------------------------------------------------------------------------
     if stiff:
         for i in range(n_z):
@@ -129,6 +133,15 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
                 acc += bmat[i, j] * wz[j]
         x[i] += acc + h / 6.0 * (kx1[i] + 2.0 * (kx2[i] + kx3[i]) + kx4[i])
     return best, arg
+
+
+@jit
+def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best, arg,
+            have_k1, frozen, z_ref):
+    """:func:`substep_inline` as a called function (the rare kink-location path: inlining it
+    there too would multiply the compile time)."""
+    return substep_inline(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best,
+                          arg, have_k1, frozen, z_ref)
 
 
 @jit
@@ -208,7 +221,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         for i in range(n_z):
             z0[i] = z[i]
         d0 = switch(z, x, z0, p)
-        b1, a1 = substep(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
+        b1, a1 = substep_inline(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
                          best, arg, have_k1, False, z0)
         d1 = switch(z, x, z0, p)
         if stiff and d0 > 0.0 and d1 < 0.0:

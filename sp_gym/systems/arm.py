@@ -168,8 +168,9 @@ def _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out):
     det = m11 * m22 - m12 * m12
     out[0] = w1
     out[1] = w2
-    out[2] = (m22 * r1 - m12 * r2) / det
-    out[3] = (m11 * r2 - m12 * r1) / det
+    inv_det = 1.0 / det
+    out[2] = (m22 * r1 - m12 * r2) * inv_det
+    out[3] = (m11 * r2 - m12 * r1) * inv_det
     return m11, m12, m22, det
 
 
@@ -273,13 +274,13 @@ def _slow_and_constraints(x, z, p, out, cval):
     return mass
 
 
-@njit
+@njit_inline
 def slow_constraints(x, z, u, p, out, cval):
     """``slow`` and ``constraint_values`` at ``x`` from one evaluation of the angles."""
     _slow_and_constraints(x, z, p, out, cval)
 
 
-@njit
+@njit_inline
 def slow_constraints_jac(x, z, u, p, out, cval, B):
     """:func:`slow_constraints` and :func:`slow_jac_z` at ``x`` from one mass matrix."""
     m11, m12, m22, det = _slow_and_constraints(x, z, p, out, cval)
