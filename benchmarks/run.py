@@ -143,8 +143,9 @@ def main() -> None:
     # the same stepper with fixed sub-steps (no adaptation): isolates the filter's own cost
     arm = ArmSystem()
     fb = filter_feedback(arm, "qp")
-    it_f = Integrator(arm, 1e-3, 0.01, 6, fb, rtol=0.0)
-    it_h = Integrator(arm, 1e-3, 0.01, 6)
+    n_min = gym.make("sp_gym/ArmMotor-v0").unwrapped.substeps  # the env's default minimum
+    it_f = Integrator(arm, 1e-3, 0.01, n_min, fb, rtol=0.0)
+    it_h = Integrator(arm, 1e-3, 0.01, n_min)
     for it in (it_f, it_h):
         it.step(arm_acts[0])
 
@@ -157,8 +158,8 @@ def main() -> None:
 
     it_t = time_interleaved({"f": (step_it(it_f), n), "h": (step_it(it_h), n)}, reps)
     t_f, t_h = it_t["f"], it_t["h"]
-    add("integrator only, qp at every stage / hold, fixed 6 sub-steps", f"{t_f / t_h:.2f}",
-        f"{t_f * 1e6:.2f} vs {t_h * 1e6:.2f} us")
+    add(f"integrator only, qp at every stage / hold, fixed {it_h.n_sub} sub-steps",
+        f"{t_f / t_h:.2f}", f"{t_f * 1e6:.2f} vs {t_h * 1e6:.2f} us")
 
     # -- per-call filter cost --------------------------------------------------------------------
     print("== per-call cost of each filter (arm, random states and nominals)")
@@ -189,7 +190,7 @@ def main() -> None:
 
     # -- cost of a control step as eps shrinks ---------------------------------------------------
     print("== ArmMotor-v0 step cost vs eps (integrator only, hold, random actions)")
-    eps_its = {eps: Integrator(arm, eps, 0.01, 6) for eps in (1e-1, 1e-2, 1e-3, 1e-4)}
+    eps_its = {eps: Integrator(arm, eps, 0.01, n_min) for eps in (1e-1, 1e-2, 1e-3, 1e-4)}
     for it in eps_its.values():
         it.step(arm_acts[0])
     eps_t = time_interleaved({str(e): (step_it(it), n) for e, it in eps_its.items()}, 2 * reps)

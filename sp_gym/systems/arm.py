@@ -168,9 +168,8 @@ def _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out):
     det = m11 * m22 - m12 * m12
     out[0] = w1
     out[1] = w2
-    inv_det = 1.0 / det
-    out[2] = (m22 * r1 - m12 * r2) * inv_det
-    out[3] = (m11 * r2 - m12 * r1) * inv_det
+    out[2] = (m22 * r1 - m12 * r2) / det
+    out[3] = (m11 * r2 - m12 * r1) / det
     return m11, m12, m22, det
 
 
