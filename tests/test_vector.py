@@ -698,3 +698,39 @@ def test_workers_without_polling_give_the_same_results(monkeypatch):
     runs.append(_rollout(make_vec(ARM, 4, eps=np.array([1e-3, 5e-3, 0.0, 0.02])), actions, seed=2)[0])
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
+
+
+def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it():
+    eps = np.array([1e-3, 5e-3, 0.0, 0.02, 0.01, 2e-3, 0.03, 1e-4])
+    actions = random_actions(make_vec(ARM, 8).single_action_space, 8, 8, seed=6)
+    ref = _rollout(make_vec(ARM, 8, eps=eps), actions, seed=1)[0]
+    venv = make_vec(ARM, 8, workers=2, eps=eps)
+    pool = venv.unwrapped._pool
+    try:
+        # the split is proportional to each process's speed, at least one env each
+        assert pool._split(np.array([1.0, 1.0])) == [(0, 4), (4, 8)]
+        assert pool._split(np.array([1.0, 3.0])) == [(0, 6), (6, 8)]
+        assert pool._split(np.array([1.0, 1e6])) == [(0, 7), (7, 8)]
+        assert pool._split(np.array([1e6, 1.0])) == [(0, 1), (1, 8)]
+        # a worker measured 4x slower per env gets a quarter of this process's share
+        venv.reset(seed=1)
+        calls = []
+        original = pool._run
+
+        def slow_worker(what, messages, local=None):
+            times = original(what, messages, local=local)
+            calls.append([b - a for a, b in pool.slices])
+            return [times[0], 4.0 * times[0] * (calls[-1][1] / calls[-1][0])]
+
+        pool._run = slow_worker
+        for _ in range(12):
+            venv.step(actions[0])
+        assert calls[0] == [4, 4] and calls[-1] == [6, 2]
+        # whatever the split, each env gets the same steps as in one process
+        pool._run = original
+        pool._cost = np.array([1.0, 5.0])
+        pool._slices = pool._split(pool._cost)
+        got = _rollout(venv, actions, seed=1)[0]
+        np.testing.assert_array_equal(got, ref)
+    finally:
+        venv.close()

@@ -5,7 +5,9 @@ threads ran 4-40x slower at times on the shared 2-core machines this suite is de
 parallelism is across *processes*: the batch arrays (states ``Y``, actions ``A``, per-env
 contexts ``CTX`` and the ``active`` mask) live in shared memory, and each worker process steps a
 contiguous slice of the envs with the same generated stepper (imported by name from the kernel
-cache, so it runs the very same machine code). The parent process is one of the ``k`` workers:
+cache, so it runs the very same machine code). The slices follow each process's measured speed
+(:meth:`ProcessBatchStepper.step`): on these shared machines one core is often slower than the
+other for seconds at a time, and an equal split made every step wait for it. The parent process is one of the ``k`` workers:
 it steps the first slice itself while ``k - 1`` worker processes step the others, so no core
 waits idle for the slowest reply and one wake-up latency leaves the critical path. Everything
 else (autoreset, rewards, ``info``) stays in the parent. A step costs two small socket messages
@@ -93,7 +95,8 @@ def _attach(spec: dict[str, tuple[str, tuple[int, ...], str]]) -> tuple[list[Sha
 
 
 def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child process
-    """Worker loop: ``("bind", ref, spec, lo, hi)``, ``("step",)``, ``("close",)``."""
+    """Worker loop: ``("bind", ref, spec)``, ``("step", lo, hi)`` (replies with its compute
+    time), ``("close",)``."""
     from sp_gym import _codegen
 
     blocks: list[SharedMemory] = []
@@ -108,16 +111,18 @@ def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child p
             break
         try:
             if msg[0] == "step":
-                step_batch(*views)  # type: ignore[misc]
-                conn.send(("ok",))
+                _, lo, hi = msg
+                t0 = time.perf_counter()
+                step_batch(*(v[lo:hi] for v in views))  # type: ignore[misc]
+                conn.send(("ok", time.perf_counter() - t0))
             elif msg[0] == "bind":
-                _, ref, spec, lo, hi = msg
+                _, ref, spec = msg
                 views = ()
                 for shm in blocks:
                     shm.close()
                 blocks, arrays = _attach(spec)
                 step_batch = _codegen.resolve(ref)
-                views = tuple(arrays[k][lo:hi] for k in _ARRAYS)
+                views = tuple(arrays[k] for k in _ARRAYS)
                 conn.send(("ok",))
             elif msg[0] == "close":
                 break
@@ -210,8 +215,11 @@ class ProcessBatchStepper:
         assert num_envs >= workers, "at least one env per worker"
         _sweep()
         self.workers = workers
-        edges = np.linspace(0, num_envs, workers + 1).round().astype(int)
-        self._slices = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        self.num_envs = num_envs
+        #: seconds per env of each slice (exponential moving average); sets the next split
+        self._cost = np.ones(workers)
+        self._balanced = False
+        self._slices = self._split(self._cost)
         self._local: Any = None  # (step_batch, views) of this process's slice, set by bind
         self._arrays: dict[str, np.ndarray] = {}
         self._spin = _spin_seconds()  # checked here, so that a bad value fails in this process
@@ -282,21 +290,56 @@ class ProcessBatchStepper:
         missing = [k for k in _ARRAYS if k not in self._blocks]
         assert not missing, f"allocate {missing} with array() first"
         spec = {k: self._specs[k] for k in _ARRAYS}
-        lo, hi = self._slices[0]
         self._local = None
-        self._run("bind", [("bind", ref, spec, a, b) for a, b in self._slices[1:]])
-        self._local = (step_batch, tuple(self._arrays[k][lo:hi] for k in _ARRAYS))
+        self._run("bind", [("bind", ref, spec)] * (self.workers - 1))
+        self._local = (step_batch, tuple(self._arrays[k] for k in _ARRAYS))
+
+    @property
+    def slices(self) -> list[tuple[int, int]]:
+        """The ``(lo, hi)`` env ranges of the next step: this process's first, then each worker's."""
+        return list(self._slices)
+
+    def _split(self, cost: np.ndarray) -> list[tuple[int, int]]:
+        """Contiguous slices with sizes proportional to ``1 / cost`` (equal expected times),
+        at least one env each."""
+        n, k = self.num_envs, self.workers
+        share = (1.0 / cost) / np.sum(1.0 / cost)
+        edges = np.concatenate([[0.0], np.cumsum(share)]) * n
+        edges = np.round(edges).astype(int)
+        edges[0], edges[k] = 0, n
+        for i in range(1, k):  # at least one env per slice (num_envs >= workers)
+            edges[i] = max(edges[i], edges[i - 1] + 1)
+        for i in range(k - 1, 0, -1):
+            edges[i] = min(edges[i], edges[i + 1] - 1)
+        return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
 
     def step(self) -> None:
-        """One batched step of every env slice (blocks until all workers are done)."""
+        """One batched step of every env slice (blocks until all workers are done).
+
+        **Load balancing.** Each slice's compute time per env is tracked (a moving average over
+        steps) and the next step's split gives each process a share proportional to its speed,
+        so that a process slowed for a while (a busy core, cache placement) does not hold every
+        step up. Each env is stepped by exactly one process with the same code, so the results
+        do not depend on the split.
+        """
         if self._local is None:
             raise RuntimeError("sp_gym vector-env workers are stopped (closed, or after a failure); "
                                "build a new vector env")
-        self._run("step", [("step",)] * (self.workers - 1), local=self._local)
+        times = self._run("step", [("step", a, b) for a, b in self._slices[1:]], local=self._local)
+        sizes = np.array([b - a for a, b in self._slices], dtype=float)
+        measured = np.asarray(times) / sizes
+        if np.all(np.isfinite(measured)) and np.all(measured > 0.0):
+            # bounded against one-off outliers (e.g. a slice whose envs were all inactive)
+            mid = float(np.median(measured))
+            measured = np.clip(measured, 0.25 * mid, 4.0 * mid)
+            self._cost = 0.7 * self._cost + 0.3 * measured if self._balanced else measured
+            self._balanced = True
+            self._slices = self._split(self._cost)
 
-    def _run(self, what: str, messages: list[tuple[Any, ...]], local: Any = None) -> None:
+    def _run(self, what: str, messages: list[tuple[Any, ...]], local: Any = None) -> list[float]:
         """Send one message to each worker process, run ``local`` (this process's slice) while
-        they work, and wait for every reply; raise on any failure.
+        they work, and wait for every reply; raise on any failure. Returns the compute seconds
+        of this process's slice and of each worker's (``nan`` where a reply carries none).
 
         After a failure the workers are stopped: the env that owns this stepper must be rebuilt.
         Worker ``i`` (``1 <= i < workers``) steps slice ``i``; slice 0 is this process's.
@@ -310,9 +353,13 @@ class ProcessBatchStepper:
             except (OSError, ValueError):
                 errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
         local_error: BaseException | None = None
+        times = [math.nan] * self.workers
         if local is not None:
+            lo, hi = self._slices[0]
             try:
-                local[0](*local[1])
+                t0 = time.perf_counter()
+                local[0](*(v[lo:hi] for v in local[1]))
+                times[0] = time.perf_counter() - t0
             except BaseException as exc:  # the replies are collected first, then it is re-raised
                 local_error = exc
         for i in sent:
@@ -325,11 +372,14 @@ class ProcessBatchStepper:
                 continue
             if reply[0] != "ok":
                 errors.append(f"worker {i + 1}:\n{reply[1]}")
+            elif len(reply) > 1:
+                times[i + 1] = float(reply[1])
         if local_error is not None:
             raise local_error
         if errors:
             self.close()
             raise RuntimeError(f"sp_gym vector-env worker failed during {what}: " + "\n".join(errors))
+        return times
 
     def close(self) -> None:
         """Stop the workers and free the shared memory (idempotent)."""
