@@ -708,10 +708,10 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
     pool = venv.unwrapped._pool
     try:
         # the split is proportional to each process's speed, at least one env each
-        assert pool._split(np.array([1.0, 1.0])) == [(0, 4), (4, 8)]
-        assert pool._split(np.array([1.0, 3.0])) == [(0, 6), (6, 8)]
-        assert pool._split(np.array([1.0, 1e6])) == [(0, 7), (7, 8)]
-        assert pool._split(np.array([1e6, 1.0])) == [(0, 1), (1, 8)]
+        assert pool._split([1.0, 1.0]) == [(0, 4), (4, 8)]
+        assert pool._split([1.0, 3.0]) == [(0, 6), (6, 8)]
+        assert pool._split([1.0, 1e6]) == [(0, 7), (7, 8)]
+        assert pool._split([1e6, 1.0]) == [(0, 1), (1, 8)]
         # a worker measured 4x slower per env gets a quarter of this process's share
         venv.reset(seed=1)
         calls = []
@@ -728,9 +728,24 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
         assert calls[0] == [4, 4] and calls[-1] == [6, 2]
         # whatever the split, each env gets the same steps as in one process
         pool._run = original
-        pool._cost = np.array([1.0, 5.0])
+        pool._cost = [1.0, 5.0]
         pool._slices = pool._split(pool._cost)
         got = _rollout(venv, actions, seed=1)[0]
         np.testing.assert_array_equal(got, ref)
     finally:
         venv.close()
+
+
+def test_arm_batch_reward_equals_the_single_env_reward_bit_for_bit():
+    env = gym.make(ARM, eps=1e-3, reward_weights=(0.3, 2e-3), target_bonus=1.5).unwrapped
+    rng = np.random.default_rng(8)
+    Y = np.column_stack([rng.uniform(-1, 4, 64), rng.uniform(-2, 2, 64), rng.normal(0, 3, (64, 2)),
+                         rng.normal(0, 10, (64, 2))])
+    A = rng.uniform(-60, 60, (64, 2))
+    batch = env._reward_batch(Y, A)
+    single = []
+    for y, a in zip(Y, A):
+        env._integrator.y[:] = y
+        single.append(env._reward(a))
+    np.testing.assert_array_equal(batch, single)
+    assert np.ptp(batch) > 1.0  # not constant

@@ -217,7 +217,7 @@ class ProcessBatchStepper:
         self.workers = workers
         self.num_envs = num_envs
         #: seconds per env of each slice (exponential moving average); sets the next split
-        self._cost = np.ones(workers)
+        self._cost = [1.0] * workers
         self._balanced = False
         self._slices = self._split(self._cost)
         self._local: Any = None  # (step_batch, views) of this process's slice, set by bind
@@ -299,19 +299,24 @@ class ProcessBatchStepper:
         """The ``(lo, hi)`` env ranges of the next step: this process's first, then each worker's."""
         return list(self._slices)
 
-    def _split(self, cost: np.ndarray) -> list[tuple[int, int]]:
+    def _split(self, cost: list[float]) -> list[tuple[int, int]]:
         """Contiguous slices with sizes proportional to ``1 / cost`` (equal expected times),
-        at least one env each."""
+        at least one env each. (Plain Python: numpy's call overhead on arrays of ``workers``
+        elements cost more than the rest of the balancing.)"""
         n, k = self.num_envs, self.workers
-        share = (1.0 / cost) / np.sum(1.0 / cost)
-        edges = np.concatenate([[0.0], np.cumsum(share)]) * n
-        edges = np.round(edges).astype(int)
-        edges[0], edges[k] = 0, n
+        speed = [1.0 / c for c in cost]
+        total = sum(speed)
+        edges = [0] * (k + 1)
+        acc = 0.0
+        for i in range(1, k):
+            acc += speed[i - 1]
+            edges[i] = int(round(n * acc / total))
+        edges[k] = n
         for i in range(1, k):  # at least one env per slice (num_envs >= workers)
             edges[i] = max(edges[i], edges[i - 1] + 1)
         for i in range(k - 1, 0, -1):
             edges[i] = min(edges[i], edges[i + 1] - 1)
-        return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        return [(edges[i], edges[i + 1]) for i in range(k)]
 
     def step(self) -> None:
         """One batched step of every env slice (blocks until all workers are done).
@@ -326,13 +331,14 @@ class ProcessBatchStepper:
             raise RuntimeError("sp_gym vector-env workers are stopped (closed, or after a failure); "
                                "build a new vector env")
         times = self._run("step", [("step", a, b) for a, b in self._slices[1:]], local=self._local)
-        sizes = np.array([b - a for a, b in self._slices], dtype=float)
-        measured = np.asarray(times) / sizes
-        if np.all(np.isfinite(measured)) and np.all(measured > 0.0):
+        measured = [t / (b - a) for t, (a, b) in zip(times, self._slices)]
+        if all(math.isfinite(c) and c > 0.0 for c in measured):
             # bounded against one-off outliers (e.g. a slice whose envs were all inactive)
-            mid = float(np.median(measured))
-            measured = np.clip(measured, 0.25 * mid, 4.0 * mid)
-            self._cost = 0.7 * self._cost + 0.3 * measured if self._balanced else measured
+            mid = sorted(measured)[len(measured) // 2]
+            measured = [min(max(c, 0.25 * mid), 4.0 * mid) for c in measured]
+            if self._balanced:
+                measured = [0.7 * c + 0.3 * m for c, m in zip(self._cost, measured)]
+            self._cost = measured
             self._balanced = True
             self._slices = self._split(self._cost)
 

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from sp_gym._jit import njit
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.systems.arm import ArmParams, ArmSystem
@@ -15,6 +16,18 @@ from sp_gym.systems.base import check_finite_positive, replace_params
 
 #: Redraws of an unsafe start before :meth:`ArmMotorEnv.reset` gives up.
 _MAX_START_DRAWS = 1000
+
+
+@njit
+def _reward_batch_kernel(y, a, qt0, qt1, bonus, inv_2sigma_sq, w_omega, w_action, out):
+    """:meth:`ArmMotorEnv._reward` for each row of ``y`` ``(N, 6)`` and ``a`` ``(N, 2)``, in the
+    same operation order (so equal to it bit for bit); one pass instead of fifteen numpy calls."""
+    for i in range(y.shape[0]):
+        e1, e2 = y[i, 0] - qt0, y[i, 1] - qt1
+        e_sq = e1 * e1 + e2 * e2
+        out[i] = (bonus * math.exp(-e_sq * inv_2sigma_sq)
+                  - (e_sq + w_omega * (y[i, 2] * y[i, 2] + y[i, 3] * y[i, 3])
+                     + w_action * (a[i, 0] * a[i, 0] + a[i, 1] * a[i, 1])))
 
 
 class ArmMotorEnv(SlowFastEnv):
@@ -184,13 +197,12 @@ class ArmMotorEnv(SlowFastEnv):
 
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
-        # column arithmetic, as in _reward: numpy's reductions over an axis of length 2 cost
-        # more than the rest of the vector env's own work at N = 4096
-        e1, e2 = y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]
-        e_sq = e1 * e1 + e2 * e2
-        w1, w2, a1, a2 = y[:, 2], y[:, 3], a[:, 0], a[:, 1]
-        return (self.target_bonus * np.exp(-e_sq * self._inv_2sigma_sq)
-                - (e_sq + self.w_omega * (w1 * w1 + w2 * w2) + self.w_action * (a1 * a1 + a2 * a2)))
+        out = np.empty(y.shape[0])
+        _reward_batch_kernel(np.ascontiguousarray(y, dtype=np.float64),
+                             np.ascontiguousarray(a, dtype=np.float64),
+                             float(self.q_target[0]), float(self.q_target[1]), self.target_bonus,
+                             self._inv_2sigma_sq, self.w_omega, self.w_action, out)
+        return out
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)

@@ -229,12 +229,14 @@ class SlowFastVectorEnv(VectorEnv):
             self._pool.step()
         else:
             self._step_batch(self.Y, A, self.CTX, active)
-        out = self._out
+        # one gather of every env's output block (rows of CTX, about 2 kB apart); the info arrays
+        # below are columns of this fresh copy
+        out = self._out.copy()
         finite = out[:, OUT_FINITE] > 0.5
         nonfinite = active & ~finite
         if nonfinite.any():
             self.Y[nonfinite] = self._Y_prev[nonfinite]
-        margin = out[:, OUT_MARGIN].copy()
+        margin = out[:, OUT_MARGIN]
         rewards = self._proto._reward_batch(self.Y, A)
         self._steps += active
         terminated = nonfinite.copy()
@@ -247,9 +249,9 @@ class SlowFastVectorEnv(VectorEnv):
             "min_margin": margin,
             "min_margin_constraint": out[:, OUT_ARGMIN].astype(np.int64),
             "cost": cost,
-            "h": out[:, OUT_H].copy(),
-            "V": out[:, OUT_V].copy(),
-            "u": out[:, OUT_U:].copy(),
+            "h": out[:, OUT_H],
+            "V": out[:, OUT_V],
+            "u": out[:, OUT_U:],
             "nonfinite": nonfinite,
         }
         if nonfinite.any():  # as the single env: the last finite state, no barrier values
