@@ -221,8 +221,13 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         for i in range(n_z):
             z0[i] = z[i]
         d0 = switch(z, x, z0, p)
+        # Where the start is inside a smooth mode (d0 > 0), the sub-step integrates that mode
+        # (no projection at the stages), so that a kink inside it shows as a sign change of the
+        # switching function: with the projection at every stage the multiplier of a projected
+        # flow stopped at 0 and the kink went unnoticed (one-step error 4.6e-5 on the plant).
+        # Without modes (always_smooth) the two flows are the same function.
         b1, a1 = substep_inline(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
-                         best, arg, have_k1, False, z0)
+                                best, arg, have_k1, d0 > 0.0, z0)
         d1 = switch(z, x, z0, p)
         if stiff and d0 > 0.0 and d1 < 0.0:
             # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0, integrating the trial

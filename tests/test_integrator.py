@@ -189,15 +189,20 @@ def test_plant_kink_in_one_step_is_located_accurately(rm, relerr):
 
 
 @pytest.mark.parametrize(
-    ("name", "eps", "seed"),
-    [("arm", 1e-4, 2), ("plant", 1e-2, 11)],
+    ("name", "eps", "seed", "hold"),
+    [("arm", 1e-4, 2, 10), ("plant", 1e-2, 11, 10), ("plant", 1e-2, 13, 2)],
 )
-def test_other_sequences_after_one_second(name, eps, seed, cases, reference, relerr):
-    """The acceptance on further sequences of the same distribution (100 ms pieces)."""
+def test_other_sequences_after_one_second(name, eps, seed, hold, cases, reference, relerr):
+    """The acceptance on further sequences of the same distribution (100 or 20 ms pieces).
+
+    The plant's seed 13 is a regression: its multiplier reaches 0 inside a sub-step at t = 0.12 s
+    and, while the sub-step projected every stage, the kink went undetected (2.7e-6 after 1 s)."""
     case = cases[name]
-    ref, _ = reference(case, eps, seed=seed, hold=10)
-    it, _ = _run_integrator(case, eps, case.actions(seed=seed, hold=10))
+    ref, switches = reference(case, eps, seed=seed, hold=hold)
+    it, _ = _run_integrator(case, eps, case.actions(seed=seed, hold=hold))
     assert relerr(it.y, ref[-1]) <= TOL
+    if name == "plant":
+        assert len(switches) >= 4
 
 
 # --------------------------------------------------------------------------------------------
