@@ -59,6 +59,11 @@ def _rec_fast(z, x, u, p, out):
     out[0] = u[0] + x[0] - z[0]
 
 
+def _rec_fast_in_mode(z, x, u, p, z_ref, out):
+    # the toy has no modes: the stepper integrates a smooth start with this one
+    _rec_fast(z, x, u, p, out)
+
+
 def _rec_z_eq(x, u, p, out):
     CALLS.append(("z_eq", x.copy(), u.copy()))
     out[0] = u[0] + x[0]
@@ -68,9 +73,10 @@ class RecordingToySystem(ToySystem):
     """The toy system with Python dynamics kernels that record their inputs."""
 
     name: ClassVar[str] = "recording-toy"
-    # the toy's kernels with the three that see the input replaced (the others stay compiled)
+    # the toy's kernels with those that see the input replaced (the others stay compiled)
     kernels: ClassVar[SystemKernels] = dataclasses.replace(
-        ToySystem.kernels, slow=_rec_slow, fast=_rec_fast, z_eq=_rec_z_eq)
+        ToySystem.kernels, slow=_rec_slow, fast=_rec_fast, fast_in_mode=_rec_fast_in_mode,
+        z_eq=_rec_z_eq)
 
 
 class RecordingSystemEnv(SlowFastEnv):
