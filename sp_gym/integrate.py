@@ -114,6 +114,8 @@ def etd_coefficients(diag, eps, h, out):
 
 #: Sub-steps per unit of ``h * explicit_rate / eps``.
 EXPLICIT_STEPS_PER_UNIT_RATE = 40.0
+
+
 def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> int:
     """Sub-steps per control step: ``minimum``, raised where the fast part is stiff.
 

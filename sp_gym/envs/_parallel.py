@@ -7,9 +7,10 @@ contexts ``CTX`` and the ``active`` mask) live in shared memory, and each worker
 contiguous slice of the envs with the same generated stepper (imported by name from the kernel
 cache, so it runs the very same machine code). The slices follow each process's measured speed
 (:meth:`ProcessBatchStepper.step`): on these shared machines one core is often slower than the
-other for seconds at a time, and an equal split made every step wait for it. The parent process is one of the ``k`` workers:
-it steps the first slice itself while ``k - 1`` worker processes step the others, so no core
-waits idle for the slowest reply and one wake-up latency leaves the critical path. Everything
+other for seconds at a time, and an equal split made every step wait for it. The parent process
+is one of the ``k`` workers: it steps the first slice itself while ``k - 1`` worker processes
+step the others, so no core waits idle for the slowest reply and one wake-up latency leaves the
+critical path. Everything
 else (autoreset, rewards, ``info``) stays in the parent. A step costs two small socket messages
 per worker process on top of the compute.
 
