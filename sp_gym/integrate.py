@@ -113,7 +113,7 @@ def etd_coefficients(diag, eps, h, out):
 
 
 #: Sub-steps per unit of ``h * explicit_rate / eps``.
-EXPLICIT_STEPS_PER_UNIT_RATE = 40.0
+EXPLICIT_STEPS_PER_UNIT_RATE = 20.0
 
 
 def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> int:
@@ -130,8 +130,10 @@ def n_substeps(system: SlowFastSystem, eps: float, dt: float, minimum: int) -> i
       constant is a few times shorter than ``h`` (about 1e-4 <= eps <= 1e-3 for the arm at the
       defaults), and ``minimum`` is multiplied by ``system.stiff_substep_factor`` there.
     * **Explicit stiffness.** The remainder of the fast dynamics that is integrated explicitly
-      has rate at most ``system.explicit_rate / eps``; we keep ``h * rate <= 1/40``, which holds
-      the error of the explicit part near 1e-7 per unit time.
+      has rate at most ``system.explicit_rate / eps``; we keep ``h * rate <= 1/20``. Over 21
+      input sequences of the plant (eps = 1e-3, 1e-2, 1e-1) this left at most 8.6e-8 relative
+      error after 1 s; 1/10 left 1.5e-6. (It was 1/40 while the plant's kinks inside a sub-step
+      could go undetected, an error that more sub-steps only made rarer.)
     """
     n = int(minimum)
     if eps > 0.0:
