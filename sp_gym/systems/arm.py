@@ -497,8 +497,9 @@ class ArmSystem(SlowFastSystem):
     def stiff_substep_factor(self) -> float:
         """Twice the sub-steps where ``h R / eps > 1.25`` (the default ratio): there ETDRK4's
         order reduction left up to 3e-6 relative error after 1 s at 4 or 5 sub-steps
-        (1e-4 <= eps <= 6e-4; 22 input sequences against a 300-sub-step solution), at most
-        5.1e-7 with 10; at eps = 1e-3 (ratio 1.2) 5 sub-steps leave 4.1e-7."""
+        (1e-4 <= eps <= 6e-4; 20 input sequences against a 300-sub-step solution,
+        ``benchmarks/substep_accuracy.py``), at most 5.1e-7 with 10; at eps = 1e-3 (ratio 1.2)
+        5 sub-steps leave 4.1e-7."""
         return 2.0
 
     def barrier_components(self, x: Any) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]

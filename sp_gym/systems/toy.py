@@ -148,5 +148,6 @@ class ToySystem(SlowFastSystem):
     def stiff_substep_factor(self) -> float:
         """Twice the sub-steps where ``h / eps > 0.5``: there ETDRK4's order reduction left up
         to 3.5e-6 relative error after 1 s at the minimal 2 sub-steps (eps = 3e-3; 20 input
-        sequences against a 400-sub-step solution), 2.1e-7 with 4."""
+        sequences against a 300-sub-step solution, ``benchmarks/substep_accuracy.py``), 2.1e-7
+        with 4."""
         return 2.0
