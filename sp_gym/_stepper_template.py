@@ -3,10 +3,11 @@
 Not imported directly. Each (system, feedback law) pair gets its own instance in which the free
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
 values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
-``jac_z``, ``switch``, ``barrier``, the feedback kernel ``fb``, the dimensions ``n_x``,
-``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and, from :mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``
-and the ``OUT_*`` offsets. A cacheable instance is
-a generated module file, so numba's on-disk cache works for it (closures are never cached).
+``jac_z``, ``switch``, ``fast_mode``, ``barrier``, the feedback kernel ``fb``, the dimensions
+``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and, from
+:mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS`` and the ``OUT_*``
+offsets. A cacheable instance is a generated module file, so numba's on-disk cache works for it
+(closures are never cached).
 """
 # ruff: noqa: F821
 # --- template body ---
