@@ -400,11 +400,18 @@ def step_ctx(y, a, ctx):
 
 
 @jit
-def step_batch(Y, A, CTX, active):
+def step_batch(Y, A, CTX, active, OUT):
     """Batched :func:`step_ctx` over the leading axis (per-env ``eps`` in each context).
 
-    ``active[i] == False`` skips env ``i`` (e.g. an episode that already ended).
+    ``active[i] == False`` skips env ``i`` (e.g. an episode that already ended). Each stepped
+    env's output block is copied to its row of ``OUT`` ``(N, OUT_U + n_u)`` while it is in
+    cache: the caller then copies one contiguous block instead of gathering one row per env
+    about 2 kB apart (for 4096 envs, 27 us instead of 94 us of a 3 ms two-process step).
     """
+    n_out = OUT_U + n_u
     for e in range(Y.shape[0]):
         if active[e]:
             step_ctx(Y[e], A[e], CTX[e])
+            o = int(CTX[e, 9])
+            for k in range(n_out):
+                OUT[e, k] = CTX[e, o + k]

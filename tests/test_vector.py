@@ -8,6 +8,8 @@ vector env runs the same compiled stepper, so the numbers must agree exactly (to
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -131,9 +133,9 @@ def test_one_batched_call_of_the_single_envs_stepper():
     assert step_batch.py_func.__module__ == step_ctx.py_func.__module__
     calls = []
 
-    def counting(Y, A, CTX, active):
+    def counting(Y, A, CTX, active, OUT):
         calls.append(active.copy())
-        return step_batch(Y, A, CTX, active)
+        return step_batch(Y, A, CTX, active, OUT)
 
     venv._step_batch = counting
     venv.reset(seed=0)
@@ -604,6 +606,7 @@ def test_workers_give_identical_results_with_filter_monitor_and_autoreset():
                                                     method="qp"))
     try:
         assert two.unwrapped.workers == 2 and two.unwrapped._pool_bound
+        assert two.unwrapped._R is not None  # the rewards too are computed in the workers
         obs1, inf1 = _rollout(one, actions, seed=4)
         obs2, inf2 = _rollout(two, actions, seed=4)
         np.testing.assert_array_equal(obs1, obs2)
@@ -638,6 +641,36 @@ def test_workers_split_the_batch_and_close_frees_shared_memory():
     for name in names:
         with pytest.raises(FileNotFoundError):
             SharedMemory(name=name)
+
+
+def test_an_unclosed_vector_env_with_workers_exits_quietly():
+    # an env never closed (here kept alive to the final collection by a reference cycle) still
+    # has arrays over its shared blocks at interpreter exit; SharedMemory.__del__ used to print
+    # a BufferError traceback for each block then
+    script = (
+        "import numpy as np, gymnasium as gym, sp_gym\n"
+        "v = gym.make_vec('sp_gym/Toy-v0', num_envs=4, workers=2,"
+        " vectorization_mode='vector_entry_point')\n"
+        "v.reset(seed=0)\n"
+        "v.step(np.zeros((4, 1)))\n"
+        "v.cycle = v\n"
+        "print('stepped')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "stepped"
+    assert "BufferError" not in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_output_rows_are_the_steppers_output_blocks():
+    venv = make_vec(ARM, 3, eps=np.array([1e-3, 0.0, 0.02])).unwrapped
+    venv.reset(seed=0)
+    venv.step(np.array([[5.0, -3.0], [0.0, 1.0], [-2.0, 2.0]]))
+    o = int(venv.CTX[0, 9])  # the layout's output offset
+    block = venv.CTX[:, o:o + venv._out.shape[1]]
+    np.testing.assert_array_equal(venv._out, block)
+    assert venv._out.flags.c_contiguous
 
 
 @pytest.mark.parametrize("workers", [0, -2, 1.5, True])

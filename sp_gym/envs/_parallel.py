@@ -3,16 +3,17 @@
 The compiled stepper is single-threaded by design: numba ``prange`` and BLAS/torch intra-op
 threads ran 4-40x slower at times on the shared 2-core machines this suite is developed on. So
 parallelism is across *processes*: the batch arrays (states ``Y``, actions ``A``, per-env
-contexts ``CTX`` and the ``active`` mask) live in shared memory, and each worker process steps a
-contiguous slice of the envs with the same generated stepper (imported by name from the kernel
-cache, so it runs the very same machine code). The slices follow each process's measured speed
+contexts ``CTX``, the ``active`` mask, the output rows ``OUT`` and the rewards ``R``) live in
+shared memory, and each worker process steps a contiguous slice of the envs with the same
+generated stepper (imported by name from the kernel cache, so it runs the very same machine
+code), then computes that slice's rewards with the env's compiled reward kernel where it has one. The slices follow each process's measured speed
 (:meth:`ProcessBatchStepper.step`): on these shared machines one core is often slower than the
 other for seconds at a time, and an equal split made every step wait for it. The parent process
 is one of the ``k`` workers: it steps the first slice itself while ``k - 1`` worker processes
 step the others, so no core waits idle for the slowest reply and one wake-up latency leaves the
 critical path. Everything
-else (autoreset, rewards, ``info``) stays in the parent. A step costs two small socket messages
-per worker process on top of the compute.
+else (autoreset, ``info``) stays in the parent. A step costs two small socket messages per
+worker process on top of the compute.
 
 **Waiting.** Between steps a worker polls its socket for up to ``SP_GYM_WORKER_SPIN`` seconds
 (environment variable, default ``0.002``; ``0`` turns it off) before it blocks, and the parent
@@ -44,7 +45,6 @@ import numpy as np
 
 from sp_gym.errors import InvalidParameterError
 
-_ARRAYS = ("Y", "A", "CTX", "active")
 _START_TIMEOUT = 120.0  # seconds for a worker interpreter to start and connect
 
 
@@ -95,14 +95,20 @@ def _attach(spec: dict[str, tuple[str, tuple[int, ...], str]]) -> tuple[list[Sha
     return blocks, arrays
 
 
+def _run_calls(calls: list[tuple[Any, list[tuple[np.ndarray, bool]]]], lo: int, hi: int) -> None:
+    """Run each bound ``fn(*arrays)`` on the env slice ``[lo, hi)`` (whole arrays passed as
+    they are), in order."""
+    for fn, args in calls:
+        fn(*(a if whole else a[lo:hi] for a, whole in args))
+
+
 def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child process
-    """Worker loop: ``("bind", ref, spec)``, ``("step", lo, hi)`` (replies with its compute
-    time), ``("close",)``."""
+    """Worker loop: ``("bind", [(ref, keys), ...], spec)``, ``("step", lo, hi)`` (replies with
+    its compute time), ``("close",)``."""
     from sp_gym import _codegen
 
     blocks: list[SharedMemory] = []
-    step_batch = None
-    views: tuple[np.ndarray, ...] = ()
+    calls: list[tuple[Any, list[tuple[np.ndarray, bool]]]] = []
     spin = _spin_seconds()
     while True:
         try:
@@ -114,22 +120,22 @@ def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child p
             if msg[0] == "step":
                 _, lo, hi = msg
                 t0 = time.perf_counter()
-                step_batch(*(v[lo:hi] for v in views))  # type: ignore[misc]
+                _run_calls(calls, lo, hi)
                 conn.send(("ok", time.perf_counter() - t0))
             elif msg[0] == "bind":
-                _, ref, spec = msg
-                views = ()
+                _, refs, spec = msg
+                calls = []
                 for shm in blocks:
                     shm.close()
-                blocks, arrays = _attach(spec)
-                step_batch = _codegen.resolve(ref)
-                views = tuple(arrays[k] for k in _ARRAYS)
+                blocks, arrays = _attach({k: v[:3] for k, v in spec.items()})
+                calls = [(_codegen.resolve(ref), [(arrays[k], spec[k][3]) for k in keys])
+                         for ref, keys in refs]
                 conn.send(("ok",))
             elif msg[0] == "close":
                 break
         except Exception:  # reported to the parent, which raises
             conn.send(("error", traceback.format_exc()))
-    views = ()
+    calls = []
     for shm in blocks:
         shm.close()
 
@@ -179,6 +185,21 @@ def _release(shm: SharedMemory) -> None:
         _STILL_MAPPED.append(shm)
 
 
+class _Block(SharedMemory):
+    """A shared-memory block whose collection does not complain about live array views.
+
+    At interpreter exit a vector env that was never closed still has arrays over its blocks;
+    :class:`SharedMemory`'s ``__del__`` then printed a ``BufferError`` traceback per block.
+    The mapping goes with the process anyway (the name is unlinked by :func:`_release`).
+    """
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except BufferError:
+            pass
+
+
 _STILL_MAPPED: list[SharedMemory] = []
 
 
@@ -193,7 +214,8 @@ def _sweep() -> None:
 
 
 class ProcessBatchStepper:
-    """Runs ``step_batch(Y, A, CTX, active)`` on ``workers`` slices of the envs in parallel.
+    """Runs bound compiled batch kernels (the stepper ``step_batch(Y, A, CTX, active, OUT)``,
+    then e.g. a reward kernel) on ``workers`` slices of the envs in parallel.
 
     Args:
         workers: number of processes that step the batch (>= 2): this one (the first slice)
@@ -204,11 +226,11 @@ class ProcessBatchStepper:
             ``if __name__ == "__main__"`` guard needed).
         num_envs: batch size; the envs are split into contiguous, near-equal slices.
 
-    Use :meth:`array` to allocate the shared batch arrays, :meth:`bind` to hand the workers a
-    stepper (its ``"module:qualname"`` in the kernel cache, and the same stepper compiled in
-    this process) and the arrays, :meth:`step` to run
-    one batched step, :meth:`close` to stop the workers and free the shared memory (also done
-    when the object is collected).
+    Use :meth:`array` to allocate the shared batch arrays, :meth:`bind` to hand the workers the
+    kernels (each by its ``"module:qualname"``, e.g. in the kernel cache, with the same kernel
+    compiled in this process) and the arrays they take, :meth:`step` to run one batched step,
+    :meth:`close` to stop the workers and free the shared memory (also done when the object is
+    collected).
     """
 
     def __init__(self, workers: int, num_envs: int) -> None:
@@ -221,13 +243,13 @@ class ProcessBatchStepper:
         self._cost = [1.0] * workers
         self._balanced = False
         self._slices = self._split(self._cost)
-        self._local: Any = None  # (step_batch, views) of this process's slice, set by bind
+        self._local: Any = None  # [(kernel, [(array, whole)])] of this process, set by bind
         self._arrays: dict[str, np.ndarray] = {}
         self._spin = _spin_seconds()  # checked here, so that a bad value fails in this process
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen[bytes]] = []
         self._blocks: dict[str, SharedMemory] = {}
-        self._specs: dict[str, tuple[str, tuple[int, ...], str]] = {}
+        self._specs: dict[str, tuple[str, tuple[int, ...], str, bool]] = {}
         self._live_blocks: list[SharedMemory] = []  # every block made, released at close
         authkey = os.urandom(32)
         self._sockdir = tempfile.mkdtemp(prefix="sp_gym-")
@@ -261,11 +283,12 @@ class ProcessBatchStepper:
         self._finalizer = weakref.finalize(self, _shutdown, self._procs, self._conns,
                                            self._live_blocks)
 
-    def array(self, key: str, shape: tuple[int, ...], dtype: Any = np.float64) -> np.ndarray:
-        """A zeroed array in shared memory for batch array ``key`` (one of Y, A, CTX, active)."""
-        assert key in _ARRAYS, key
+    def array(self, key: str, shape: tuple[int, ...], dtype: Any = np.float64,
+              whole: bool = False) -> np.ndarray:
+        """A zeroed array ``key`` in shared memory: a batch array whose leading axis is the env
+        (each process gets its slice), or with ``whole=True`` one passed whole (parameters)."""
         nbytes = max(1, int(np.prod(shape)) * np.dtype(dtype).itemsize)
-        shm = SharedMemory(create=True, size=nbytes)
+        shm = _Block(create=True, size=nbytes)
         self._live_blocks.append(shm)
         old = self._blocks.get(key)
         self._blocks[key] = shm
@@ -275,7 +298,7 @@ class ProcessBatchStepper:
         arr = np.frombuffer(raw, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
         arr[...] = 0
         self._arrays[key] = arr
-        self._specs[key] = (shm.name, tuple(shape), np.dtype(dtype).str)
+        self._specs[key] = (shm.name, tuple(shape), np.dtype(dtype).str, bool(whole))
         if old is not None:  # the workers map it until the next bind; POSIX keeps it valid
             try:
                 old.unlink()
@@ -283,17 +306,22 @@ class ProcessBatchStepper:
                 pass
         return arr
 
-    def bind(self, ref: str, step_batch: Any) -> None:
-        """Hand every worker the stepper ``ref`` and the current shared arrays.
+    def bind(self, calls: list[tuple[str, Any, tuple[str, ...]]]) -> None:
+        """Hand every worker the kernels to run per step, in order, and the shared arrays.
 
-        ``step_batch`` is the same stepper in this process, which steps the first slice.
+        Each call is ``(ref, kernel, keys)``: the kernel's ``"module:qualname"`` (what the
+        workers import), the same kernel in this process (which runs the first slice), and the
+        keys of the arrays it takes, in order (see :meth:`array`).
         """
-        missing = [k for k in _ARRAYS if k not in self._blocks]
+        keys = {k for _, _, ks in calls for k in ks}
+        missing = sorted(keys - set(self._blocks))
         assert not missing, f"allocate {missing} with array() first"
-        spec = {k: self._specs[k] for k in _ARRAYS}
+        spec = {k: self._specs[k] for k in keys}
+        refs = [(ref, tuple(ks)) for ref, _, ks in calls]
         self._local = None
-        self._run("bind", [("bind", ref, spec)] * (self.workers - 1))
-        self._local = (step_batch, tuple(self._arrays[k] for k in _ARRAYS))
+        self._run("bind", [("bind", refs, spec)] * (self.workers - 1))
+        self._local = [(fn, [(self._arrays[k], self._specs[k][3]) for k in ks])
+                       for _, fn, ks in calls]
 
     @property
     def slices(self) -> list[tuple[int, int]]:
@@ -365,7 +393,7 @@ class ProcessBatchStepper:
             lo, hi = self._slices[0]
             try:
                 t0 = time.perf_counter()
-                local[0](*(v[lo:hi] for v in local[1]))
+                _run_calls(local, lo, hi)
                 times[0] = time.perf_counter() - t0
             except BaseException as exc:  # the replies are collected first, then it is re-raised
                 local_error = exc

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -19,9 +20,13 @@ _MAX_START_DRAWS = 1000
 
 
 @njit
-def _reward_batch_kernel(y, a, qt0, qt1, bonus, inv_2sigma_sq, w_omega, w_action, out):
+def _reward_batch_kernel(y, a, prm, out):
     """:meth:`ArmMotorEnv._reward` for each row of ``y`` ``(N, 6)`` and ``a`` ``(N, 2)``, in the
-    same operation order (so equal to it bit for bit); one pass instead of fifteen numpy calls."""
+    same operation order (so equal to it bit for bit); one pass instead of fifteen numpy calls.
+
+    ``prm = (q_target_1, q_target_2, target_bonus, 1 / (2 sigma^2), w_omega, w_action)``.
+    """
+    qt0, qt1, bonus, inv_2sigma_sq, w_omega, w_action = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     for i in range(y.shape[0]):
         e1, e2 = y[i, 0] - qt0, y[i, 1] - qt1
         e_sq = e1 * e1 + e2 * e2
@@ -198,11 +203,15 @@ class ArmMotorEnv(SlowFastEnv):
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
         out = np.empty(y.shape[0])
-        _reward_batch_kernel(np.ascontiguousarray(y, dtype=np.float64),
-                             np.ascontiguousarray(a, dtype=np.float64),
-                             float(self.q_target[0]), float(self.q_target[1]), self.target_bonus,
-                             self._inv_2sigma_sq, self.w_omega, self.w_action, out)
+        kernel, prm = self._reward_kernel()
+        kernel(np.ascontiguousarray(y, dtype=np.float64),
+               np.ascontiguousarray(a, dtype=np.float64), prm, out)
         return out
+
+    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+        prm = np.array([self.q_target[0], self.q_target[1], self.target_bonus,
+                        self._inv_2sigma_sq, self.w_omega, self.w_action], dtype=np.float64)
+        return _reward_batch_kernel, prm
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)

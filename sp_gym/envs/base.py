@@ -8,6 +8,7 @@ picture; this class owns validation, the integrator, the stage feedback law, saf
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar, SupportsFloat
 
 import gymnasium as gym
@@ -295,6 +296,15 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _reward(self, a: np.ndarray) -> float:
         raise NotImplementedError
+
+    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray] | None:
+        """Hook: ``(kernel, params)``, a compiled module-level ``kernel(Y, A, params, out)``
+        writing :meth:`_reward` of each row of ``Y`` ``(N, n_x + n_z)`` and ``A`` ``(N, n_u)``
+        into ``out`` ``(N,)`` bit for bit, and its ``params`` (float64). The vector env runs it
+        in every worker process beside the stepper. ``None`` (default): it calls
+        ``_reward_batch(Y, A)`` in this process.
+        """
+        return None
 
     def _draw(self, surface: Any) -> None:
         raise NotImplementedError

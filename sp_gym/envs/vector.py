@@ -112,6 +112,9 @@ class SlowFastVectorEnv(VectorEnv):
         else:
             self.Y = np.zeros((self.num_envs, n_y))
         self._Y_prev = np.zeros_like(self.Y)
+        # the env's compiled reward (if any) runs beside the stepper, in the workers too
+        self._reward_kernel = proto._reward_kernel()
+        self._R: np.ndarray | None = None
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
@@ -137,6 +140,8 @@ class SlowFastVectorEnv(VectorEnv):
                        n_substeps(self.system, float(e), self.dt, self._proto.substeps),
                        feedback.params, rtol, self._atol)
             for e in self.eps])
+        n_out = OUT_U + self.system.n_u
+        out_rows = np.zeros((self.num_envs, n_out))
         if self._pool is not None:
             self._pool_bound = False
             ref = _codegen.reference(batch)
@@ -150,11 +155,21 @@ class SlowFastVectorEnv(VectorEnv):
                 shared = self._pool.array("CTX", ctx.shape)
                 shared[:] = ctx
                 ctx = shared
-                self._pool.bind(ref, batch)
+                out_rows = self._pool.array("OUT", out_rows.shape)
+                calls = [(ref, batch, ("Y", "A", "CTX", "active", "OUT"))]
+                self._R = None
+                rk = self._reward_kernel
+                rk_ref = None if rk is None else _codegen.reference(rk[0])
+                if rk is not None and rk_ref is not None:
+                    params = self._pool.array("reward_params", rk[1].shape, whole=True)
+                    params[:] = rk[1]
+                    self._R = self._pool.array("R", (self.num_envs,))
+                    calls.append((rk_ref, rk[0], ("Y", "A", "reward_params", "R")))
+                self._pool.bind(calls)
                 self._pool_bound = True
         self.CTX = ctx
-        o = self._out_offset = layout.offsets["out"]
-        self._out = self.CTX[:, o:o + OUT_U + self.system.n_u]
+        #: every env's output block after its last step (the stepper copies it here)
+        self._out = out_rows
 
     @property
     def feedback_stats(self) -> np.ndarray:
@@ -216,7 +231,9 @@ class SlowFastVectorEnv(VectorEnv):
             else:
                 raise InvalidActionError(
                     f"actions must have shape {shape} (num_envs, action dim), got {np.shape(actions)}")
-        if not np.all(np.isfinite(A)):
+        # a finite sum means finite entries (NaN and inf propagate); an overflowing sum of
+        # finite values falls through to the exact test
+        if not math.isfinite(float(A.sum())) and not np.all(np.isfinite(A)):
             bad = np.flatnonzero(~np.all(np.isfinite(A), axis=1))
             raise InvalidActionError(f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
         resetting = self._prev_done.copy()
@@ -228,16 +245,21 @@ class SlowFastVectorEnv(VectorEnv):
             self._active[:] = active
             self._pool.step()
         else:
-            self._step_batch(self.Y, A, self.CTX, active)
-        # one gather of every env's output block (rows of CTX, about 2 kB apart); the info arrays
-        # below are columns of this fresh copy
+            self._step_batch(self.Y, A, self.CTX, active, self._out)
+        # the info arrays below are columns of this fresh copy
         out = self._out.copy()
         finite = out[:, OUT_FINITE] > 0.5
         nonfinite = active & ~finite
         if nonfinite.any():
             self.Y[nonfinite] = self._Y_prev[nonfinite]
         margin = out[:, OUT_MARGIN]
-        rewards = self._proto._reward_batch(self.Y, A)
+        if self._pool_bound and self._R is not None:
+            rewards = self._R.copy()  # computed by the workers (before the restore above)
+        elif self._reward_kernel is not None:
+            rewards = np.empty(self.num_envs)
+            self._reward_kernel[0](self.Y, A, self._reward_kernel[1], rewards)
+        else:
+            rewards = self._proto._reward_batch(self.Y, A)
         self._steps += active
         terminated = nonfinite.copy()
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -286,9 +308,8 @@ class SlowFastVectorEnv(VectorEnv):
             # private copies first, so that no array views keep the shared blocks mapped
             self.Y = self.Y.copy()
             self.CTX = self.CTX.copy()
-            o = self._out_offset
-            self._out = self.CTX[:, o:o + OUT_U + self.system.n_u]
-            self._A = self._active = None  # type: ignore[assignment]
+            self._out = self._out.copy()
+            self._A = self._active = self._R = None  # type: ignore[assignment]
             self._pool.close()
             self._pool = None
             self._pool_bound = False
