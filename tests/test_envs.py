@@ -498,3 +498,36 @@ def test_arm_start_distribution_without_a_safe_state_is_reported() -> None:
                    obstacle_radius=5.0)
     with pytest.raises(InvalidParameterError, match="no safe start"):
         env.reset(seed=0)
+
+
+# -- adaptive tolerances as constructor arguments ------------------------------------------------
+
+def _filtered_run(env: gym.Env, steps: int = 15) -> np.ndarray:
+    from sp_gym.wrappers import CBFSafetyFilter
+
+    env = CBFSafetyFilter(env, method="qp")
+    env.reset(seed=0, options={"state": np.zeros(6)})
+    rng = np.random.default_rng(3)
+    for _ in range(steps):
+        env.step(rng.uniform(-60.0, 60.0, 2))
+    return env.unwrapped._integrator.y.copy()
+
+
+def test_rtol_atol_arguments_equal_set_tolerances() -> None:
+    env = gym.make("sp_gym/ArmMotor-v0", eps=0.01, rtol=1e-9, atol=1e-11)
+    it = env.unwrapped._integrator
+    assert (it.rtol, it.atol) == (1e-9, 1e-11)
+    y_arg = _filtered_run(env)
+    other = gym.make("sp_gym/ArmMotor-v0", eps=0.01)
+    other.unwrapped.set_tolerances(1e-9, 1e-11)
+    np.testing.assert_array_equal(y_arg, _filtered_run(other))
+    # and they matter: the default tolerance gives a different trajectory
+    assert not np.array_equal(y_arg, _filtered_run(gym.make("sp_gym/ArmMotor-v0", eps=0.01)))
+
+
+@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize(("kwargs", "name"), [({"rtol": -1e-6}, "rtol"), ({"rtol": math.nan}, "rtol"),
+                                              ({"atol": 0.0}, "atol"), ({"atol": "tight"}, "atol")])
+def test_bad_tolerances_are_clear_errors(env_id: str, kwargs: dict, name: str) -> None:
+    with pytest.raises(InvalidParameterError, match=name):
+        gym.make(env_id, **kwargs)

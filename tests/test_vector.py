@@ -782,3 +782,27 @@ def test_arm_batch_reward_equals_the_single_env_reward_bit_for_bit():
         single.append(env._reward(a))
     np.testing.assert_array_equal(batch, single)
     assert np.ptp(batch) > 1.0  # not constant
+
+
+def test_vector_env_takes_the_single_envs_tolerances():
+    """``rtol``/``atol`` reach every env's context, and filtered runs equal single envs."""
+    kw = {"eps": np.array([0.01, 0.002]), "rtol": 1e-9, "atol": 1e-11}
+    venv = VectorCBFSafetyFilter(make_vec(ARM, 2, **kw), method="qp")
+    base = venv.unwrapped
+    assert (base._rtol, base._atol) == (1e-9, 1e-11)
+    np.testing.assert_array_equal(base.CTX[:, 16:18], [[1e-9, 1e-11]] * 2)
+    actions = random_actions(venv.single_action_space, 8, 2, seed=2)
+    venv.reset(seed=0)
+    for A in actions:
+        venv.step(A)
+    for i, eps in enumerate(kw["eps"]):
+        env = CBFSafetyFilter(gym.make(ARM, eps=float(eps), rtol=1e-9, atol=1e-11), method="qp")
+        env.reset(seed=i)
+        for A in actions:
+            env.step(A[i])
+        np.testing.assert_array_equal(env.unwrapped._integrator.y, base.Y[i])
+    # set_tolerances re-installs the filter with the new values
+    base.set_tolerances(1e-7, 1e-9)
+    np.testing.assert_array_equal(base.CTX[:, 16:18], [[1e-7, 1e-9]] * 2)
+    with pytest.raises(InvalidParameterError, match="rtol"):
+        base.set_tolerances(-1.0)

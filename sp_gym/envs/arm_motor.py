@@ -12,6 +12,7 @@ from gymnasium import spaces
 from sp_gym._jit import njit
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
+from sp_gym.integrate import DEFAULT_ATOL, DEFAULT_RTOL
 from sp_gym.systems.arm import ArmParams, ArmSystem
 from sp_gym.systems.base import check_finite_positive, replace_params
 
@@ -119,6 +120,9 @@ class ArmMotorEnv(SlowFastEnv):
     | ``target_bonus`` | ``2.0``       | height :math:`c` of the Gaussian bonus at the target   |
     | ``bonus_width`` | ``10 deg``     | its width :math:`\\sigma` (rad)                         |
     | ``violation_tol`` | ``1e-6``     | a violation is ``hbar_j < -violation_tol``             |
+    | ``rtol``, ``atol`` | ``1e-6``, ``1e-8`` | tolerances of the adaptive sub-steps under a     |
+    |                 |                | stage feedback law (``CBFSafetyFilter``); see the      |
+    |                 |                | README on the filtered loop's accuracy                 |
     | ``render_mode`` | ``None``       | ``"human"`` or ``"rgb_array"``                         |
     | ``params``      | ``ArmParams()``| all physical/barrier parameters at once                |
     | ``**physical``  |                | any field of ``ArmParams`` (``m``, ``R``, ``K_I``, ...)|
@@ -145,6 +149,8 @@ class ArmMotorEnv(SlowFastEnv):
         bonus_width: float = math.radians(10.0),
         violation_tol: float = 1e-6,
         render_mode: str | None = None,
+        rtol: float = DEFAULT_RTOL,
+        atol: float = DEFAULT_ATOL,
         params: ArmParams | None = None,
         **physical: Any,
     ) -> None:
@@ -153,7 +159,8 @@ class ArmMotorEnv(SlowFastEnv):
             raise TypeError(f"params must be an ArmParams, got {type(base)!r}")
         system = ArmSystem(replace_params(base, physical, "ArmMotorEnv"))
         super().__init__(system, eps=eps, dt=dt, substeps=substeps,
-                         violation_tol=violation_tol, render_mode=render_mode)
+                         violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
+                         atol=atol)
         self.q_target = np.asarray(q_target, dtype=np.float64).reshape(-1)
         if self.q_target.shape != (2,) or not np.all(np.isfinite(self.q_target)):
             raise InvalidParameterError(f"q_target must be two finite angles (rad), got {q_target!r}")

@@ -16,6 +16,8 @@ import numpy as np
 
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
     HOLD,
     OUT_ARGMIN,
     OUT_H,
@@ -81,12 +83,16 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         substeps: int,
         violation_tol: float,
         render_mode: str | None,
+        rtol: float = DEFAULT_RTOL,
+        atol: float = DEFAULT_ATOL,
     ) -> None:
         self.system = system
         self.eps = check_eps(eps)
         self.dt = check_finite_positive("dt", dt)
         self.substeps = check_substeps(substeps)
         self.violation_tol = check_finite_positive("violation_tol", violation_tol, allow_zero=True)
+        rtol = check_finite_positive("rtol", rtol, allow_zero=True)
+        atol = check_finite_positive("atol", atol)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise InvalidParameterError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
@@ -94,7 +100,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=max(1, round(1.0 / self.dt)))
-        self._integrator = Integrator(system, self.eps, self.dt, self.substeps)
+        self._integrator = Integrator(system, self.eps, self.dt, self.substeps, rtol=rtol,
+                                      atol=atol)
         self._y_prev = np.zeros_like(self._integrator.y)
         self._action_shape: tuple[int, ...] = (system.n_u,)
         self._renderer: Any = None

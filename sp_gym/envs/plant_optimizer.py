@@ -9,6 +9,7 @@ from gymnasium import spaces
 
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
+from sp_gym.integrate import DEFAULT_ATOL, DEFAULT_RTOL
 from sp_gym.systems.base import check_finite_positive, replace_params
 from sp_gym.systems.optimizer import PlantOptimizerSystem, PlantParams
 
@@ -68,6 +69,8 @@ class PlantOptimizerEnv(SlowFastEnv):
     | ``x_target``    | ``-2.0``         | target of the task reward                         |
     | ``init_noise``  | ``0.1``          | half-width of the initial x noise                 |
     | ``violation_tol`` | ``1e-6``       | a violation is ``hbar < -violation_tol``          |
+    | ``rtol``, ``atol`` | ``1e-6``, ``1e-8`` | adaptive sub-step tolerances under a stage   |
+    |                 |                  | feedback law (``set_feedback``)                   |
     | ``render_mode`` | ``None``         | ``"human"`` or ``"rgb_array"``                   |
     | ``**physical``  |                  | fields of ``PlantParams`` (gamma, eta, rho, ...)  |
 
@@ -89,6 +92,8 @@ class PlantOptimizerEnv(SlowFastEnv):
         init_noise: float = 0.1,
         violation_tol: float = 1e-6,
         render_mode: str | None = None,
+        rtol: float = DEFAULT_RTOL,
+        atol: float = DEFAULT_ATOL,
         params: PlantParams | None = None,
         **physical: Any,
     ) -> None:
@@ -107,7 +112,8 @@ class PlantOptimizerEnv(SlowFastEnv):
             raise TypeError(f"params must be a PlantParams, got {type(base)!r}")
         system = PlantOptimizerSystem(replace_params(base, physical, "PlantOptimizerEnv"))
         super().__init__(system, eps=eps, dt=dt, substeps=substeps,
-                         violation_tol=violation_tol, render_mode=render_mode)
+                         violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
+                         atol=atol)
         self.optimizer = optimizer
         self.x_target = float(x_target)
         if not np.isfinite(self.x_target):

@@ -9,6 +9,7 @@ from gymnasium import spaces
 
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
+from sp_gym.integrate import DEFAULT_ATOL, DEFAULT_RTOL
 from sp_gym.systems.base import check_finite_positive, replace_params
 from sp_gym.systems.toy import ToyParams, ToySystem
 
@@ -61,6 +62,8 @@ class ToyEnv(SlowFastEnv):
     | ``x_target``    | ``1.5`` | target of the task reward                        |
     | ``init_range``  | ``0.5`` | half-width of the initial x distribution         |
     | ``violation_tol`` | ``1e-6`` | a violation is ``hbar < -violation_tol``      |
+    | ``rtol``, ``atol`` | ``1e-6``, ``1e-8`` | adaptive sub-step tolerances under a   |
+    |                 |         | stage feedback law (``CBFSafetyFilter``)         |
     | ``render_mode`` | ``None``| ``"human"`` or ``"rgb_array"``                  |
     | ``beta``        | ``1.0`` | safe half-width (field of ``ToyParams``)         |
 
@@ -78,6 +81,8 @@ class ToyEnv(SlowFastEnv):
         init_range: float = 0.5,
         violation_tol: float = 1e-6,
         render_mode: str | None = None,
+        rtol: float = DEFAULT_RTOL,
+        atol: float = DEFAULT_ATOL,
         params: ToyParams | None = None,
         **physical: Any,
     ) -> None:
@@ -86,7 +91,8 @@ class ToyEnv(SlowFastEnv):
             raise TypeError(f"params must be a ToyParams, got {type(base)!r}")
         system = ToySystem(replace_params(base, physical, "ToyEnv"))
         super().__init__(system, eps=eps, dt=dt, substeps=substeps,
-                         violation_tol=violation_tol, render_mode=render_mode)
+                         violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
+                         atol=atol)
         self.x_target = float(x_target)
         if not np.isfinite(self.x_target):
             raise InvalidParameterError(f"x_target must be finite, got {x_target!r}")

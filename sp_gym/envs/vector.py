@@ -25,8 +25,6 @@ from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
     ADAPT_H_LAST,
-    DEFAULT_ATOL,
-    DEFAULT_RTOL,
     HOLD,
     N_STATS,
     OUT_ARGMIN,
@@ -41,7 +39,7 @@ from sp_gym.integrate import (
     get_stepper,
     n_substeps,
 )
-from sp_gym.systems.base import check_eps
+from sp_gym.systems.base import check_eps, check_finite_positive
 
 
 class SlowFastVectorEnv(VectorEnv):
@@ -118,7 +116,8 @@ class SlowFastVectorEnv(VectorEnv):
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
-        self._rtol, self._atol = DEFAULT_RTOL, DEFAULT_ATOL
+        # the single env's adaptive tolerances (its rtol/atol arguments) for every env
+        self._rtol, self._atol = proto._integrator.rtol, proto._integrator.atol
         self.set_feedback(None)
 
     # -- feedback / contexts ---------------------------------------------------------------------
@@ -316,9 +315,9 @@ class SlowFastVectorEnv(VectorEnv):
 
     def set_tolerances(self, rtol: float, atol: float | None = None) -> None:
         """Adaptive sub-step tolerances under a feedback law (as ``SlowFastEnv.set_tolerances``)."""
-        self._rtol = float(rtol)
+        self._rtol = check_finite_positive("rtol", rtol, allow_zero=True)
         if atol is not None:
-            self._atol = float(atol)
+            self._atol = check_finite_positive("atol", atol)
         self.set_feedback(self.feedback)
 
 
