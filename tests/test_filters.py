@@ -674,3 +674,47 @@ def test_bad_osqp_arguments(arm: ArmSystem) -> None:
             OSQPFilter(arm, u_max=bad)
     with pytest.raises(InvalidParameterError, match="eta"):
         OSQPFilter(arm, eta=-0.5)
+
+
+# -- the arm's fused reduced model + barrier kernel -----------------------------------------------
+
+def test_arm_reduced_affine_barrier_is_bit_identical_to_the_two_kernels():
+    from sp_gym.systems import arm as arm_module
+
+    p = ArmSystem().p
+    rng = np.random.default_rng(11)
+    xs = np.column_stack([rng.uniform(-4, 4, 500), rng.uniform(-4, 4, 500),
+                          rng.normal(0, 3, 500), rng.normal(0, 3, 500)])
+    f0, g, grad = np.zeros(4), np.zeros((4, 2)), np.zeros(4)
+    f0_ref, g_ref, grad_ref = np.zeros(4), np.zeros((4, 2)), np.zeros(4)
+    for x in xs:
+        h = arm_module.reduced_affine_barrier(x, p, f0, g, grad)
+        arm_module.reduced_affine(x, p, f0_ref, g_ref)
+        assert h == arm_module.barrier(x, p, grad_ref)
+        np.testing.assert_array_equal(f0, f0_ref)
+        np.testing.assert_array_equal(g, g_ref)
+        np.testing.assert_array_equal(grad, grad_ref)
+
+
+@pytest.mark.parametrize("method", ["qp", "half_sontag", "softplus"])
+def test_fused_filter_feedback_equals_the_unfused_one(method):
+    from sp_gym.safety.filters import _build_filter_kernel, action_nominal
+
+    arm = ArmSystem()
+    fb = filter_feedback(arm, method)
+    unfused = _build_filter_kernel(ArmSystem, ArmSystem.kernels.barrier, action_nominal,
+                                   fused=False)
+    assert fb.kernel is _build_filter_kernel(ArmSystem, ArmSystem.kernels.barrier,
+                                             action_nominal)  # the default is the fused one
+    assert fb.kernel is not unfused
+    rng = np.random.default_rng(12)
+    fp1, fp2 = fb.params.copy(), fb.params.copy()
+    u1, u2, s1, s2, z = np.zeros(2), np.zeros(2), np.zeros(5), np.zeros(5), np.zeros(2)
+    for _ in range(300):
+        x = np.array([rng.uniform(0, 3), rng.uniform(-1.5, 1.5), *rng.normal(0, 2, 2)])
+        a = rng.uniform(-60, 60, 2)
+        fb.kernel(x, z, a, arm.p, fp1, u1, s1)
+        unfused(x, z, a, arm.p, fp2, u2, s2)
+        np.testing.assert_array_equal(u1, u2)
+    np.testing.assert_array_equal(s1, s2)
+    assert s1[1] > 0  # some evaluations intervened

@@ -1,15 +1,15 @@
 """Template of the compiled CBF stage feedback (see :mod:`sp_gym._codegen`).
 
 Free names: the system's ``reduced_affine`` kernel, the ``barrier`` and ``nominal`` kernels,
-the dimensions ``n_x``, ``n_u``, the decorator ``jit``, and from :mod:`sp_gym.safety.filters`
-``apply_filter`` and the ``_FP_*`` parameter offsets.
+``model_barrier`` (the system's ``reduced_affine_barrier``, both at once, used by
+``kernel_fused``), the dimensions ``n_x``, ``n_u``, the decorators ``jit`` and ``jit_inline``,
+and from :mod:`sp_gym.safety.filters` ``apply_filter`` and the ``_FP_*`` parameter offsets.
 """
 # ruff: noqa: F821
 # --- template body ---
-@jit
-def kernel(x, z, a, p, fp, u_out, stats):
-    """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
-    alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
+@jit_inline
+def _views(fp):
+    """The nominal's parameters and the scratch vectors packed in ``fp``."""
     n_nom = int(fp[_FP_NNOM])
     nom = fp[_FP_HEAD:_FP_HEAD + n_nom]
     o = _FP_HEAD + n_nom
@@ -22,9 +22,13 @@ def kernel(x, z, a, p, fp, u_out, stats):
     ud = fp[o:o + n_u]
     o += n_u
     b = fp[o:o + n_u]
-    nominal(x, a, p, nom, ud)
-    reduced_affine(x, p, f0, gmat)
-    h = barrier(x, p, grad)
+    return nom, f0, gmat, grad, ud, b
+
+
+@jit_inline
+def _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats):
+    """The affine condition from ``h``, its gradient and the reduced model; the filter."""
+    alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
     av = alpha * h - eta
     for i in range(n_x):
         av += grad[i] * f0[i]
@@ -38,3 +42,23 @@ def kernel(x, z, a, p, fp, u_out, stats):
     if status >= 1:
         stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
     stats[4] = max(stats[4], corr)  # STAT_MAX_CORRECTION
+
+
+@jit
+def kernel(x, z, a, p, fp, u_out, stats):
+    """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
+    nom, f0, gmat, grad, ud, b = _views(fp)
+    nominal(x, a, p, nom, ud)
+    reduced_affine(x, p, f0, gmat)
+    h = barrier(x, p, grad)
+    _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats)
+
+
+@jit
+def kernel_fused(x, z, a, p, fp, u_out, stats):
+    """:func:`kernel` with the reduced model and the barrier from one ``model_barrier`` call
+    (bit-identical; the system's default barrier only)."""
+    nom, f0, gmat, grad, ud, b = _views(fp)
+    nominal(x, a, p, nom, ud)
+    h = model_barrier(x, p, f0, gmat, grad)
+    _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats)

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from sp_gym._jit import njit_inline
+from sp_gym._jit import njit, njit_inline
 from sp_gym.errors import InvalidParameterError, SolverError
 from sp_gym.integrate import (
     STAT_EVALS,
@@ -156,18 +156,37 @@ def action_nominal(x, a, p, nom, out):
 _FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_HEAD = 0, 1, 2, 3, 4, 5
 
 
+@njit
+def _no_model_barrier(x, p, f0, G, grad):  # pragma: no cover - bound, never called
+    """``model_barrier`` of a system without ``reduced_affine_barrier`` (whose filter uses the
+    unfused kernel); a NaN barrier would make the filter report a fallback."""
+    return math.nan
+
+
 def _build_filter_kernel(system_type: type[SlowFastSystem], barrier: Callable[..., Any],
-                         nominal: Callable[..., Any]) -> Callable[..., None]:
-    """Instantiate the stage-feedback template for one system, barrier and nominal."""
+                         nominal: Callable[..., Any], fused: bool | None = None
+                         ) -> Callable[..., None]:
+    """Instantiate the stage-feedback template for one system, barrier and nominal.
+
+    ``fused`` (default: where the barrier is the system's own and the system has a
+    ``reduced_affine_barrier`` kernel) evaluates the reduced model and the barrier in one call.
+    """
     from sp_gym import _codegen
 
-    bindings = {"reduced_affine": system_type.kernels.reduced_affine, "barrier": barrier,
-                "nominal": nominal}
+    k = system_type.kernels
+    if fused is None:
+        fused = barrier is k.barrier and k.reduced_affine_barrier is not None
+    if fused and (barrier is not k.barrier or k.reduced_affine_barrier is None):
+        raise ValueError("a fused filter kernel needs the system's own barrier and its "
+                         "reduced_affine_barrier kernel")
+    bindings = {"reduced_affine": k.reduced_affine, "barrier": barrier, "nominal": nominal,
+                "model_barrier": (k.reduced_affine_barrier if k.reduced_affine_barrier is not None
+                                  else _no_model_barrier)}
     constants = {"n_x": system_type.n_x, "n_u": system_type.n_u}
     shared = {name: f"sp_gym.safety.filters:{name}" for name in (
         "apply_filter", "_FP_ALPHA", "_FP_ETA", "_FP_SIGMA", "_FP_METHOD", "_FP_NNOM", "_FP_HEAD")}
     mod = _codegen.instantiate("sp_gym.safety._filter_template", bindings, constants, shared)
-    return mod.kernel
+    return mod.kernel_fused if fused else mod.kernel
 
 
 _KERNELS: dict[tuple[Any, ...], Callable[..., None]] = {}

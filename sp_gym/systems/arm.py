@@ -353,6 +353,24 @@ def barrier(x, p, grad):
     Fused and allocation-free (streaming soft minimum); equal to
     ``soft_min(hocbf_values(x))``, which the tests check.
     """
+    s1, c1, _, _, s12, c12 = angles(x[0], x[1])
+    return _barrier_trig(x, p, grad, s1, c1, s12, c12)
+
+
+@njit
+def reduced_affine_barrier(x, p, f0, G, grad):
+    """:func:`reduced_affine` and :func:`barrier` at ``x`` from one evaluation of the angles,
+    bit-identical to the two calls (the CBF filter evaluates both at every stage)."""
+    s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
+    bf = p[_B] + p[_KI] * p[_KW] / p[_R]
+    m11, m12, m22, det = _accel_trig(x, -bf * x[2], -bf * x[3], s1, s2, c2, s12, p, f0)
+    _input_block(p[_KI] / (p[_R] * det), m11, m12, m22, G)
+    return _barrier_trig(x, p, grad, s1, c1, s12, c12)
+
+
+@njit_inline
+def _barrier_trig(x, p, grad, s1, c1, s12, c12):
+    """:func:`barrier` given the angles' sines and cosines."""
     q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
     gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]
     m = math.inf
@@ -377,7 +395,6 @@ def barrier(x, p, grad):
         g1 = a * g1 + b * d1
         g2 = a * g2 + b * d2
         g3 = a * g3 + b * d3
-    s1, c1, _, _, s12, c12 = angles(q1, q2)
     px, py = l * (s1 + s12), -l * (c1 + c12)
     j00, j01 = l * (c1 + c12), l * c12
     j10, j11 = l * (s1 + s12), l * s12
@@ -466,7 +483,7 @@ class ArmSystem(SlowFastSystem):
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
         constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
+        reduced_affine_barrier=reduced_affine_barrier, project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
         fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
         slow_constraints_jac=slow_constraints_jac,
     )

@@ -44,6 +44,9 @@ class SystemKernels:
         constraint_values: ``constraint_values(x, p, out)``: :math:`\\bar h_j(x)` ``(n_c,)``.
         constraints: ``constraints(x, p, out, grad)``: values and gradients ``(n_c, n_x)``.
         barrier: ``barrier(x, p, grad) -> h``: the default barrier and its gradient ``(n_x,)``.
+        reduced_affine_barrier: optional ``reduced_affine_barrier(x, p, f0, G, grad) -> h``:
+            ``reduced_affine`` and ``barrier`` in one call, bit-identical; the compiled CBF
+            filter uses it with the default barrier (the arm shares its trigonometry).
         project_fast: ``project_fast(z, p)``: in-place projection of ``z`` onto its domain
             (identity except for multipliers, which stay ``>= 0``).
         slow_jac_z: ``slow_jac_z(x, p, B)``: :math:`B(x) = \\partial f/\\partial z` ``(n_x, n_z)``.
@@ -78,6 +81,7 @@ class SystemKernels:
     fast_in_mode: Callable[..., Any]
     slow_constraints: Callable[..., Any]
     slow_constraints_jac: Callable[..., Any]
+    reduced_affine_barrier: Callable[..., Any] | None = None
 
 
 def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
