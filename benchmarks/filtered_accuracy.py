@@ -7,8 +7,9 @@ paper's start (``y = 0``, on ``q1 = q1_min``), with two nominals held over each 
 PD (``Kp = 10``, ``Kd = 4``, computed from the state at the start of each step) and seeded random
 voltages ``U[-60, 60]``. Each run at the env's default adaptive tolerance (``rtol = 1e-6``) and at
 ``rtol = 1e-8`` is compared with the same run at ``rtol = 1e-11, atol = 1e-13`` (which agrees with
-a run started 1e-9 away to about 5e-6 at worst here, so the closed loop amplifies perturbations
-only mildly and that run is the converged limit to that level).
+a run started 1e-9 away to about 6e-6 at worst here, so the closed loop amplifies perturbations
+only mildly, and with fixed 2000 sub-steps per step to 2e-5 in the state and 3e-6 in the
+margins at eps = 1e-2 and 1e-3: it is the converged limit to that level).
 
 Printed per run: stage evaluations per step, the largest error of the slow state relative to
 ``1 + |x|`` over the run, the largest error of the per-step minimum margin, and the run's
