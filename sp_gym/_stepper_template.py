@@ -176,7 +176,9 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     than ``dt / n_sub``) by the embedded third-order estimate of classical RK4,
     :math:`\\tfrac h6\\|N_x(y_{n+1}) - N_x(Y_4)\\|` in the slow components (``N_x`` the
     remainder with the sub-step's frozen ``B``), whose last evaluation is reused as the next
-    sub-step's first (first same as last). A state-feedback
+    sub-step's first (first same as last), and by the midpoint defect of the cubic Hermite
+    interpolant of ``x`` (one more evaluation per sub-step), which sees a sharp change of the
+    feedback inside the sub-step that the end-point comparison misses. A state-feedback
     law (e.g. a CBF filter, whose closed loop has eigenvalues down to about -1e4/s where two
     constraints compete in the log-sum-exp) makes the closed loop stiff where the open loop
     is not; this keeps it accurate there and costs little elsewhere. ``h_last`` carries the
@@ -301,6 +303,35 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                         sc = atol + rtol * max(abs(z[i]), abs(z0[i]))
                         e = abs(c[10, i]) * abs(r5 - kz4[i]) / sc
                         err = max(err, e)
+                # Midpoint defect of the cubic Hermite interpolant of x through both ends (one
+                # more evaluation): the estimate above compares two evaluations at the end of
+                # the sub-step and misses a sharp change of the feedback inside it (a filter
+                # engaging), whose error it underestimated twenty-fold and more. For smooth
+                # solutions h * defect is O(h^5), the order of RK4's own local error.
+                kx1, kz1 = work[0, :n_x], work[4, :n_z]
+                xm, zm, fm, um = work[8, :n_x], work[9, :n_z], work[10, :n_x], work[11, :n_u]
+                fs = work[13, :n_x]
+                for i in range(n_x):
+                    acc = kx1[i]
+                    if stiff:
+                        for j in range(n_z):
+                            acc += bmat[i, j] * z0[j]
+                    fs[i] = acc
+                    xm[i] = 0.5 * (x0[i] + x[i]) + 0.125 * h * (acc - f1c[i])
+                if stiff:
+                    # the fast state at h/2 from the exact linear response to a remainder
+                    # interpolated linearly between the ends
+                    for i in range(n_z):
+                        n1 = (g1c[i] - diag[i] * z[i]) / eps
+                        zm[i] = c[2, i] * z0[i] + c[4, i] * kz1[i] + c[5, i] * (n1 - kz1[i]) / h
+                fb(xm, zm, a, p, fp, um, stats)
+                if not stiff:
+                    z_eq(xm, um, p, zm)
+                slow(xm, zm, um, p, fm)
+                for i in range(n_x):
+                    pm = 1.5 * (x[i] - x0[i]) / h - 0.25 * (fs[i] + f1c[i])
+                    sc = atol + rtol * max(abs(x[i]), abs(x0[i]))
+                    err = max(err, h * abs(fm[i] - pm) / sc)
                 if not math.isfinite(err):
                     err = 1e10
                 fac = 4.0 if err <= 0.0 else min(4.0, max(0.2, 0.9 / math.sqrt(math.sqrt(err))))

@@ -143,7 +143,9 @@ def test_toy_feedback_is_the_closed_form_qp() -> None:
 def test_toy_simulation_matches_reference(toy_reference, toy_results, start: int,
                                           eps: float) -> None:
     t, Y, yT = toy_reference(start, eps, 5.0)
-    tr = simulate(ToySystem(), eps, ex.toy_feedback(), TOY_STARTS[start], 5.0, substeps=2)
+    # at the experiments' tolerances, so that its run below is this very trajectory
+    tr = simulate(ToySystem(), eps, ex.toy_feedback(), TOY_STARTS[start], 5.0, substeps=2,
+                  rtol=ex.RTOL, atol=ex.ATOL)
     assert tr.finite and tr.t[-1] == pytest.approx(5.0)
     assert rel(tr.y[-1], yT) < 1e-6
     h_ref = sampled_min(t, BETA**2 - Y[:, 0] ** 2)

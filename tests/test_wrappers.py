@@ -616,16 +616,17 @@ def env_closed_loop_tol(eps: float, horizon: float, rtol: float) -> np.ndarray:
 
 
 def test_full_closed_loop_converges_to_reference_with_the_tolerance() -> None:
-    """The adaptive sub-stepping under the filter: the error falls with rtol, 1e-5 at 1e-9.
+    """The adaptive sub-stepping under the filter: the error falls with rtol, 1e-6 at 1e-9.
 
-    This closed loop is stiff and sensitive where the filter switches its active constraint
-    (t = 0.11 s), so the default rtol = 1e-6 leaves ~4e-3 relative in the *state* after 2 s;
-    the safety verdicts do not depend on it (next test)."""
+    The filter engages sharply at t = 0.11 s. The end-of-sub-step estimate alone missed that
+    (the default rtol = 1e-6 left 4e-3 relative in the *state* after 2 s); with the midpoint
+    defect check it leaves 1.4e-5. Between 1e-6 and 1e-7 the errors are of one size (1.4e-5,
+    1.9e-5), so the fall is asserted over two decades."""
     ref = reference_closed_loop(0.01, 2.0)
-    errs = [_rel(env_closed_loop_tol(0.01, 2.0, r), ref) for r in (1e-6, 1e-7, 1e-9)]
-    assert errs[0] < 1e-2
+    errs = [_rel(env_closed_loop_tol(0.01, 2.0, r), ref) for r in (1e-6, 1e-8, 1e-9)]
+    assert errs[0] < 1e-4
     assert errs[0] > errs[1] > errs[2]
-    assert errs[2] < 1e-5
+    assert errs[2] < 1e-6
 
 
 def test_safety_verdicts_do_not_depend_on_the_tolerance() -> None:
@@ -644,3 +645,33 @@ def test_safety_verdicts_do_not_depend_on_the_tolerance() -> None:
             margins.append(env.episode_stats()["safety/min_margin"])
         assert abs(margins[0] - margins[1]) < 5e-4
         assert (margins[0] < -1e-6) == (margins[1] < -1e-6)
+
+
+def _held_pd_run(method: str, steps: int, rtol: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The filtered arm at eps = 0.01 under the paper's PD nominal held over each step."""
+    from sp_gym.systems.arm import pd_voltage
+
+    kw = {} if rtol is None else {"rtol": rtol, "atol": 1e-2 * rtol}
+    env = CBFSafetyFilter(gym.make(ARM, eps=0.01, **kw), method=method)
+    env.reset(seed=0, options={"state": np.zeros(6)})
+    base = env.unwrapped
+    u = np.empty(2)
+    xs, margins = [], []
+    for _ in range(steps):
+        pd_voltage(base._integrator.x, np.array([math.pi, 0.0]), 10.0, 4.0, base.system.p, u)
+        _, _, _, _, info = env.step(u)
+        xs.append(base.x)
+        margins.append(info["min_margin"])
+    return np.array(xs), np.array(margins)
+
+
+@pytest.mark.parametrize("method", ["qp", "half_sontag"])
+def test_default_tolerance_tracks_a_sharply_engaging_filter(method: str) -> None:
+    """Regression: where the filter engages sharply inside a sub-step (t = 0.11 s here), the
+    end-of-sub-step RK4(3) estimate alone stayed below the tolerance while one step added
+    1.2e-4; after 0.6 s the state was 1.3e-2 (qp) and 8e-2 (half_sontag) off and the margins
+    2.7e-3 and 7.6e-3. The midpoint defect check keeps them at 6e-4 and 4e-5."""
+    x_ref, m_ref = _held_pd_run(method, 60, 1e-11)
+    x, m = _held_pd_run(method, 60, None)
+    assert np.max(np.abs(x - x_ref) / (1.0 + np.abs(x_ref))) < 2e-3
+    assert np.max(np.abs(m - m_ref)) < 2e-4
