@@ -33,8 +33,9 @@ Progress = Callable[[str], None]
 
 #: Tolerances of the adaptive sub-steps for the experiments. The filtered closed loops are stiff
 #: and sensitive where constraints compete; at these tolerances the trajectories agree with
-#: scipy's BDF/Radau reference to ~5e-7 (the critical eps is the same at the env default 1e-6,
-#: but per-eps margins move by up to ~2e-4 there).
+#: scipy's BDF/Radau reference to ~5e-7 (the critical eps was the same at the env default
+#: 1e-6 before the midpoint defect check, with per-eps margins moved by up to ~2e-4; see the
+#: README's "Accuracy of the filtered loop" for the default's error now).
 RTOL, ATOL = 1e-10, 1e-12
 
 
