@@ -294,6 +294,10 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     sc = atol + rtol * max(abs(x[i]), abs(x0[i]))
                     e = h / 6.0 * abs(r5 - kx4[i]) / sc
                     err = max(err, e)
+                # scratch of the midpoint defect below (the stage rows are free by now)
+                kx1, kz1 = work[0, :n_x], work[4, :n_z]
+                xm, zm, fm, um = work[8, :n_x], work[9, :n_z], work[10, :n_x], work[11, :n_u]
+                fs = work[13, :n_x]
                 if stiff:
                     # fast components: the remainder's change weighted by its ETDRK4 weight
                     # (h/6 where non-stiff; about eps/|D| where stiff, i.e. the change of the
@@ -303,14 +307,14 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                         sc = atol + rtol * max(abs(z[i]), abs(z0[i]))
                         e = abs(c[10, i]) * abs(r5 - kz4[i]) / sc
                         err = max(err, e)
+                        # the fast state at h/2 for the defect: the exact linear response to
+                        # the remainder interpolated linearly between the ends (kz1, r5)
+                        zm[i] = c[2, i] * z0[i] + c[4, i] * kz1[i] + c[5, i] * (r5 - kz1[i]) / h
                 # Midpoint defect of the cubic Hermite interpolant of x through both ends (one
                 # more evaluation): the estimate above compares two evaluations at the end of
                 # the sub-step and misses a sharp change of the feedback inside it (a filter
                 # engaging), whose error it underestimated twenty-fold and more. For smooth
                 # solutions h * defect is O(h^5), the order of RK4's own local error.
-                kx1, kz1 = work[0, :n_x], work[4, :n_z]
-                xm, zm, fm, um = work[8, :n_x], work[9, :n_z], work[10, :n_x], work[11, :n_u]
-                fs = work[13, :n_x]
                 for i in range(n_x):
                     acc = kx1[i]
                     if stiff:
@@ -318,12 +322,6 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                             acc += bmat[i, j] * z0[j]
                     fs[i] = acc
                     xm[i] = 0.5 * (x0[i] + x[i]) + 0.125 * h * (acc - f1c[i])
-                if stiff:
-                    # the fast state at h/2 from the exact linear response to a remainder
-                    # interpolated linearly between the ends
-                    for i in range(n_z):
-                        n1 = (g1c[i] - diag[i] * z[i]) / eps
-                        zm[i] = c[2, i] * z0[i] + c[4, i] * kz1[i] + c[5, i] * (n1 - kz1[i]) / h
                 fb(xm, zm, a, p, fp, um, stats)
                 if not stiff:
                     z_eq(xm, um, p, zm)
@@ -443,6 +441,6 @@ def step_batch(Y, A, CTX, active, OUT):
     for e in range(Y.shape[0]):
         if active[e]:
             step_ctx(Y[e], A[e], CTX[e])
-            o = int(CTX[e, 9])
+            o = int(CTX[e, 9])  # the output block's offset (context header, as step_ctx reads)
             for k in range(n_out):
                 OUT[e, k] = CTX[e, o + k]

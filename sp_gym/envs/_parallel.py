@@ -6,7 +6,8 @@ parallelism is across *processes*: the batch arrays (states ``Y``, actions ``A``
 contexts ``CTX``, the ``active`` mask, the output rows ``OUT`` and the rewards ``R``) live in
 shared memory, and each worker process steps a contiguous slice of the envs with the same
 generated stepper (imported by name from the kernel cache, so it runs the very same machine
-code), then computes that slice's rewards with the env's compiled reward kernel where it has one. The slices follow each process's measured speed
+code), then computes that slice's rewards with the env's compiled reward kernel where it has
+one. The slices follow each process's measured speed
 (:meth:`ProcessBatchStepper.step`): on these shared machines one core is often slower than the
 other for seconds at a time, and an equal split made every step wait for it. The parent process
 is one of the ``k`` workers: it steps the first slice itself while ``k - 1`` worker processes
