@@ -633,8 +633,12 @@ def test_workers_split_the_batch_and_close_frees_shared_memory():
     assert [hi - lo for lo, hi in pool._slices] == [2, 3, 2]
     names = [shm.name for shm in pool._live_blocks]
     procs = list(pool._procs)
+    assert venv.unwrapped._R is not None  # the toy's rewards are computed in the workers
     venv.reset(seed=0)
-    venv.step(np.zeros((7, 1)))
+    one = make_vec(TOY, 7)
+    one.reset(seed=0)
+    A = np.linspace(-1.0, 1.0, 7)[:, None]
+    np.testing.assert_array_equal(venv.step(A)[1], one.step(A)[1])
     venv.close()
     assert all(p.poll() is not None for p in procs)
     from multiprocessing.shared_memory import SharedMemory
@@ -769,19 +773,29 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
         venv.close()
 
 
-def test_arm_batch_reward_equals_the_single_env_reward_bit_for_bit():
-    env = gym.make(ARM, eps=1e-3, reward_weights=(0.3, 2e-3), target_bonus=1.5).unwrapped
+@pytest.mark.parametrize("env_id, kwargs", [
+    (ARM, {"reward_weights": (0.3, 2e-3), "target_bonus": 1.5}),
+    (TOY, {"x_target": 0.7}),
+    (PLANT, {"x_target": 1.3}),
+])
+def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kwargs):
+    """Every env has a compiled reward kernel (so the workers compute the rewards), equal to
+    its scalar ``_reward`` bit for bit."""
+    env = gym.make(env_id, eps=1e-3, **kwargs).unwrapped
+    assert env._reward_kernel() is not None
     rng = np.random.default_rng(8)
-    Y = np.column_stack([rng.uniform(-1, 4, 64), rng.uniform(-2, 2, 64), rng.normal(0, 3, (64, 2)),
-                         rng.normal(0, 10, (64, 2))])
-    A = rng.uniform(-60, 60, (64, 2))
+    n_y = env._integrator.y.shape[0]
+    n_u = env.action_space.shape[0]
+    Y = rng.normal(0.0, 3.0, (64, n_y))
+    Y[:, 0] = rng.uniform(-1, 4, 64)
+    A = rng.uniform(-1, 1, (64, n_u)) * env.action_space.high
     batch = env._reward_batch(Y, A)
     single = []
     for y, a in zip(Y, A):
         env._integrator.y[:] = y
         single.append(env._reward(a))
     np.testing.assert_array_equal(batch, single)
-    assert np.ptp(batch) > 1.0  # not constant
+    assert np.ptp(batch) > 0.1  # not constant
 
 
 def test_vector_env_takes_the_single_envs_tolerances():

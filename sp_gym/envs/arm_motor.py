@@ -207,14 +207,6 @@ class ArmMotorEnv(SlowFastEnv):
         """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
         return self.distance_to_target() < math.radians(5.0)
 
-    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """:meth:`_reward` for a batch ``(N, 6)`` of states and ``(N, 2)`` of actions."""
-        out = np.empty(y.shape[0])
-        kernel, prm = self._reward_kernel()
-        kernel(np.ascontiguousarray(y, dtype=np.float64),
-               np.ascontiguousarray(a, dtype=np.float64), prm, out)
-        return out
-
     def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         prm = np.array([self.q_target[0], self.q_target[1], self.target_bonus,
                         self._inv_2sigma_sq, self.w_omega, self.w_action], dtype=np.float64)

@@ -14,6 +14,7 @@ from typing import Any, ClassVar, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
+from sp_gym._jit import njit
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
     DEFAULT_ATOL,
@@ -35,6 +36,18 @@ _OBS_LIMIT = float(np.finfo(np.float32).max)
 INFO_KEYS: tuple[str, ...] = (
     "eps", "min_margin", "min_margin_constraint", "cost", "h", "V", "u", "nonfinite",
 )
+
+
+@njit
+def quadratic_reward_kernel(y, a, prm, out):
+    """``-(w_e e^2 + w_a a_0^2)`` with ``e = y_0 - target`` for each row of ``y`` ``(N, n_y)``
+    and ``a`` ``(N, n_u)``: the reward of the toy and the plant, in the operation order of their
+    scalar :meth:`SlowFastEnv._reward` (bit for bit). ``prm = (target, w_e, w_a)``.
+    """
+    target, w_e, w_a = prm[0], prm[1], prm[2]
+    for i in range(y.shape[0]):
+        e = y[i, 0] - target
+        out[i] = -(w_e * e * e + w_a * a[i, 0] * a[i, 0])
 
 
 def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, float]:
@@ -308,10 +321,22 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         """Hook: ``(kernel, params)``, a compiled module-level ``kernel(Y, A, params, out)``
         writing :meth:`_reward` of each row of ``Y`` ``(N, n_x + n_z)`` and ``A`` ``(N, n_u)``
         into ``out`` ``(N,)`` bit for bit, and its ``params`` (float64). The vector env runs it
-        in every worker process beside the stepper. ``None`` (default): it calls
-        ``_reward_batch(Y, A)`` in this process.
+        in every worker process beside the stepper. ``None`` (default): the vector env calls
+        :meth:`_reward_batch` in this process, which a subclass then overrides.
         """
         return None
+
+    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """:meth:`_reward` for a batch ``(N, n_x + n_z)`` of states and ``(N, n_u)`` of actions
+        (by :meth:`_reward_kernel`)."""
+        rk = self._reward_kernel()
+        if rk is None:
+            raise NotImplementedError(
+                f"{type(self).__name__} needs _reward_kernel or _reward_batch for vector envs")
+        out = np.empty(y.shape[0])
+        rk[0](np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64),
+              rk[1], out)
+        return out
 
     def _draw(self, surface: Any) -> None:
         raise NotImplementedError

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-from sp_gym.envs.base import SlowFastEnv
+from sp_gym.envs.base import SlowFastEnv, quadratic_reward_kernel
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import DEFAULT_ATOL, DEFAULT_RTOL
 from sp_gym.systems.base import check_finite_positive, replace_params
@@ -105,13 +106,16 @@ class ToyEnv(SlowFastEnv):
         x = rng.uniform(-n, n)
         return np.array([x, x + rng.uniform(-0.2 * n, 0.2 * n)])
 
+    #: reward weights ``(w_e, w_a)`` of :meth:`_reward` (its vector kernel takes them too)
+    _REWARD_WEIGHTS = (1.0, 0.01)
+
     def _reward(self, a: np.ndarray) -> float:
         e = self._integrator.y[0] - self.x_target
-        return -(e * e + 0.01 * a[0] * a[0])
+        w_e, w_a = self._REWARD_WEIGHTS
+        return -(w_e * e * e + w_a * a[0] * a[0])
 
-    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
-        e = y[:, 0] - self.x_target
-        return -(e * e + 0.01 * a[:, 0] * a[:, 0])
+    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+        return quadratic_reward_kernel, np.array([self.x_target, *self._REWARD_WEIGHTS])
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
         beta = self.system.params.beta
