@@ -5,9 +5,9 @@ names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`
 values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
 ``jac_z``, ``switch``, ``fast_mode``, ``barrier``, the feedback kernel ``fb``, the dimensions
 ``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and, from
-:mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS`` and the ``OUT_*``
-offsets. A cacheable instance is a generated module file, so numba's on-disk cache works for it
-(closures are never cached).
+:mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``, the ``OUT_*``
+offsets and the context's header slots ``HDR_*``, ``ADAPT_H_LAST``. A cacheable instance is a
+generated module file, so numba's on-disk cache works for it (closures are never cached).
 """
 # ruff: noqa: F821
 # --- template body ---
@@ -384,11 +384,14 @@ def step_ctx(y, a, ctx):
     block of ``ctx`` and returns ``finite``. ``V = h(x) - (z - z_eq(x, u))^T P (z - z_eq(x, u))``
     is the composite barrier evaluated with the applied input ``u`` at the final state.
     """
-    eps, dt, n_sub = ctx[0], ctx[1], int(ctx[2])
-    o_coef, o_diag, o_p, n_p = int(ctx[3]), int(ctx[4]), int(ctx[5]), int(ctx[6])
-    o_fp, n_fp, o_out, o_work = int(ctx[7]), int(ctx[8]), int(ctx[9]), int(ctx[10])
-    o_bmat, o_cval, o_lyap, n_c = int(ctx[11]), int(ctx[12]), int(ctx[13]), int(ctx[14])
-    w = int(ctx[15])
+    eps, dt, n_sub = ctx[HDR_EPS], ctx[HDR_DT], int(ctx[HDR_N_SUB])
+    o_coef, o_diag, o_p, n_p = (int(ctx[HDR_COEF]), int(ctx[HDR_DIAG]), int(ctx[HDR_P]),
+                                int(ctx[HDR_N_P]))
+    o_fp, n_fp, o_out, o_work = (int(ctx[HDR_FP]), int(ctx[HDR_N_FP]), int(ctx[HDR_OUT]),
+                                 int(ctx[HDR_WORK]))
+    o_bmat, o_cval, o_lyap, n_c = (int(ctx[HDR_BMAT]), int(ctx[HDR_CVAL]), int(ctx[HDR_LYAP]),
+                                   int(ctx[HDR_N_C]))
+    w = int(ctx[HDR_W])
     x = y[:n_x]
     z = y[n_x:n_x + n_z]
     # work, coef, bmat and lyap: consecutive row blocks of one (rows, w) block (see Layout)
@@ -407,7 +410,7 @@ def step_ctx(y, a, ctx):
     cval = ctx[o_cval:o_cval + n_c]
     for i in range(N_STATS):
         stats[i] = 0.0
-    adapt = ctx[16:19]
+    adapt = ctx[HDR_RTOL:ADAPT_H_LAST + 1]  # [rtol, atol, h_last]
     m, j, ok = step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     adapt)
     out[OUT_MARGIN] = m
@@ -441,6 +444,6 @@ def step_batch(Y, A, CTX, active, OUT):
     for e in range(Y.shape[0]):
         if active[e]:
             step_ctx(Y[e], A[e], CTX[e])
-            o = int(CTX[e, 9])  # the output block's offset (context header, as step_ctx reads)
+            o = int(CTX[e, HDR_OUT])  # the output block's offset
             for k in range(n_out):
                 OUT[e, k] = CTX[e, o + k]

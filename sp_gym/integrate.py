@@ -216,7 +216,9 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
     constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u}
     shared = {name: f"sp_gym.integrate:{name}" for name in (
         "etd_coefficients", "N_COEF", "N_STATS", "OUT_MARGIN", "OUT_ARGMIN", "OUT_FINITE",
-        "OUT_H", "OUT_V", "OUT_STATS", "OUT_U")}
+        "OUT_H", "OUT_V", "OUT_STATS", "OUT_U", "HDR_EPS", "HDR_DT", "HDR_N_SUB", "HDR_COEF",
+        "HDR_DIAG", "HDR_P", "HDR_N_P", "HDR_FP", "HDR_N_FP", "HDR_OUT", "HDR_WORK", "HDR_BMAT",
+        "HDR_CVAL", "HDR_LYAP", "HDR_N_C", "HDR_W", "HDR_RTOL", "ADAPT_H_LAST")}
     mod = _codegen.instantiate("sp_gym._stepper_template", bindings, constants, shared)
     return mod.step_ctx, (mod.step_batch if _codegen.is_compiled_module(mod) else None)
 
@@ -224,9 +226,14 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
 # Output block of the context: positions.
 OUT_MARGIN, OUT_ARGMIN, OUT_FINITE, OUT_H, OUT_V, OUT_STATS = 0, 1, 2, 3, 4, 5
 OUT_U = OUT_STATS + N_STATS
+#: Header slots of a context (see :class:`Layout`): the step's scalars, the offsets (``HDR_*``
+#: of a block) and sizes (``HDR_N_*``) of its blocks, the adaptive tolerances and, in
+#: ``ADAPT_H_LAST``, the adaptive sub-step carried between steps. Read by name in
+#: ``step_ctx`` and ``step_batch`` (the stepper template) and here.
+(HDR_EPS, HDR_DT, HDR_N_SUB, HDR_COEF, HDR_DIAG, HDR_P, HDR_N_P, HDR_FP, HDR_N_FP, HDR_OUT,
+ HDR_WORK, HDR_BMAT, HDR_CVAL, HDR_LYAP, HDR_N_C, HDR_W, HDR_RTOL, HDR_ATOL,
+ ADAPT_H_LAST) = range(19)
 _HEADER = 20
-#: Header slot of the context holding the adaptive sub-step carried between steps.
-ADAPT_H_LAST = 18
 
 
 class Layout:
@@ -264,10 +271,14 @@ class Layout:
             feedback_params: np.ndarray, rtol: float = 0.0, atol: float = 0.0) -> np.ndarray:
         ctx = np.zeros(self.size)
         o = self.offsets
-        ctx[0], ctx[1], ctx[2] = eps, dt, n_sub
-        ctx[16], ctx[17], ctx[ADAPT_H_LAST] = rtol, atol, 0.0
-        ctx[3:16] = [o["coef"], o["diag"], o["p"], self.n_p, o["fp"], self.n_fp, o["out"],
-                     o["work"], o["bmat"], o["cval"], o["lyap"], system.n_constraints, self.w]
+        ctx[HDR_EPS], ctx[HDR_DT], ctx[HDR_N_SUB] = eps, dt, n_sub
+        ctx[HDR_RTOL], ctx[HDR_ATOL], ctx[ADAPT_H_LAST] = rtol, atol, 0.0
+        for slot, value in ((HDR_COEF, o["coef"]), (HDR_DIAG, o["diag"]), (HDR_P, o["p"]),
+                            (HDR_N_P, self.n_p), (HDR_FP, o["fp"]), (HDR_N_FP, self.n_fp),
+                            (HDR_OUT, o["out"]), (HDR_WORK, o["work"]), (HDR_BMAT, o["bmat"]),
+                            (HDR_CVAL, o["cval"]), (HDR_LYAP, o["lyap"]),
+                            (HDR_N_C, system.n_constraints), (HDR_W, self.w)):
+            ctx[slot] = value
         diag = np.ascontiguousarray(system.fast_diag, dtype=np.float64)
         ctx[o["diag"]:o["diag"] + system.n_z] = diag
         ctx[o["p"]:o["p"] + self.n_p] = system.p

@@ -26,7 +26,7 @@ from sp_gym.errors import (
     UnknownArgumentError,
 )
 from sp_gym.evaluation import make_env, make_vector_env, violation_rates
-from sp_gym.integrate import HOLD, get_stepper
+from sp_gym.integrate import HDR_ATOL, HDR_RTOL, HOLD, get_stepper
 from sp_gym.safety.filters import FilterStatus
 from sp_gym.wrappers import (
     FILTER_INFO_KEYS,
@@ -804,7 +804,7 @@ def test_vector_env_takes_the_single_envs_tolerances():
     venv = VectorCBFSafetyFilter(make_vec(ARM, 2, **kw), method="qp")
     base = venv.unwrapped
     assert (base._rtol, base._atol) == (1e-9, 1e-11)
-    np.testing.assert_array_equal(base.CTX[:, 16:18], [[1e-9, 1e-11]] * 2)
+    np.testing.assert_array_equal(base.CTX[:, HDR_RTOL:HDR_ATOL + 1], [[1e-9, 1e-11]] * 2)
     actions = random_actions(venv.single_action_space, 8, 2, seed=2)
     venv.reset(seed=0)
     for A in actions:
@@ -817,6 +817,6 @@ def test_vector_env_takes_the_single_envs_tolerances():
         np.testing.assert_array_equal(env.unwrapped._integrator.y, base.Y[i])
     # set_tolerances re-installs the filter with the new values
     base.set_tolerances(1e-7, 1e-9)
-    np.testing.assert_array_equal(base.CTX[:, 16:18], [[1e-7, 1e-9]] * 2)
+    np.testing.assert_array_equal(base.CTX[:, HDR_RTOL:HDR_ATOL + 1], [[1e-7, 1e-9]] * 2)
     with pytest.raises(InvalidParameterError, match="rtol"):
         base.set_tolerances(-1.0)
