@@ -82,6 +82,43 @@ def pd_actions_stepper(env: gym.Env) -> Callable[[int], None]:
     return fn
 
 
+def vector_rows(env_id: str, eps: float, sizes: tuple[int, ...], parallel: tuple[int, ...],
+                n: int, reps: int, add: Callable[[str, str, str], None]) -> None:
+    """Throughput of the native vector env of ``env_id`` (one process at each of ``sizes``, two
+    processes at each of ``parallel``) against gymnasium's ``SyncVectorEnv`` of 16 envs, all
+    interleaved in one timing loop; random actions over the whole action space."""
+    name = env_id.split("/")[1]
+    print(f"== {name} vector throughput (eps={eps:g}, random actions), env-steps/s")
+    sync = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, eps=eps) for _ in range(16)])
+    sync.reset(seed=0)
+    space = sync.single_action_space
+    sync_acts = RNG.uniform(space.low, space.high, (16, space.shape[0])).astype(np.float32)
+    sync.step(sync_acts)
+    loops: dict[str, tuple[Callable[[int], None], int]] = {
+        "sync": (lambda i: sync.step(sync_acts), max(n // 4, 20))}
+    configs = [(size, 1) for size in sizes] + [(size, 2) for size in parallel]
+    venvs = []
+    for size, workers in configs:
+        venv = gym.make_vec(env_id, num_envs=size, workers=workers,
+                            vectorization_mode="vector_entry_point", eps=eps)
+        venv.reset(seed=0)
+        acts = RNG.uniform(space.low, space.high, (size, space.shape[0]))
+        venv.step(acts)
+        venvs.append(venv)
+        loops[f"{size}/{workers}"] = ((lambda v, a: lambda i: v.step(a))(venv, acts),
+                                      max(5, min(2000, (VECTOR_STEPS * n) // size)))
+    vec_t = time_interleaved(loops, reps)
+    sync_rate = 16 / vec_t["sync"]
+    add(f"SyncVectorEnv(16 x {name})", f"{sync_rate:,.0f}/s", "baseline")
+    for size, workers in configs:
+        rate = size / vec_t[f"{size}/{workers}"]
+        label = f"{name} native vector env, N={size}" + (f", workers={workers}" if workers > 1 else "")
+        add(label, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+    for venv in venvs:
+        venv.close()
+    sync.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer iterations")
@@ -201,37 +238,15 @@ def main() -> None:
             f"{t * 1e6:.2f} us, {it.n_sub} sub-steps")
 
     # -- vector throughput -------------------------------------------------------------------
-    print("== ArmMotor-v0 vector throughput (eps=1e-3, random actions), env-steps/s")
-    sync = gym.vector.SyncVectorEnv([lambda: gym.make("sp_gym/ArmMotor-v0", eps=1e-3)
-                                     for _ in range(16)])
-    sync.reset(seed=0)
-    sync_acts = RNG.uniform(-60, 60, (16, 2)).astype(np.float32)
-    sync.step(sync_acts)
-    loops: dict[str, tuple[Callable[[int], None], int]] = {
-        "sync": (lambda i: sync.step(sync_acts), max(n // 4, 20))}
-    sizes = (16, 1024, 4096) if args.quick else (16, 1024, 4096, 16384)
-    configs = [(size, 1) for size in sizes]
-    # the same batch split over two processes (one per core here)
-    configs += [(size, 2) for size in ((4096,) if args.quick else (4096, 16384))]
-    venvs = []
-    for size, workers in configs:
-        venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=size, workers=workers,
-                            vectorization_mode="vector_entry_point", eps=1e-3)
-        venv.reset(seed=0)
-        acts = RNG.uniform(-60, 60, (size, 2))
-        venv.step(acts)
-        venvs.append(venv)
-        loops[f"{size}/{workers}"] = ((lambda v, a: lambda i: v.step(a))(venv, acts),
-                                      max(5, min(2000, (VECTOR_STEPS * n) // size)))
-    vec_t = time_interleaved(loops, reps)
-    sync_rate = 16 / vec_t["sync"]
-    add("SyncVectorEnv(16 x ArmMotor-v0)", f"{sync_rate:,.0f}/s", "baseline")
-    for size, workers in configs:
-        rate = size / vec_t[f"{size}/{workers}"]
-        name = f"native vector env, N={size}" + (f", workers={workers}" if workers > 1 else "")
-        add(name, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
-    for venv in venvs:
-        venv.close()
+    arm_sizes = (16, 1024, 4096) if args.quick else (16, 1024, 4096, 16384)
+    arm_parallel = (4096,) if args.quick else (4096, 16384)
+    small_sizes = (16, 1024) if args.quick else (16, 1024, 16384)
+    small_parallel = (4096,) if args.quick else (16384,)
+    for env_id, eps, sizes, parallel in (
+            ("sp_gym/ArmMotor-v0", 1e-3, arm_sizes, arm_parallel),
+            ("sp_gym/Toy-v0", 0.1, small_sizes, small_parallel),
+            ("sp_gym/PlantOptimizer-v0", 0.05, small_sizes, small_parallel)):
+        vector_rows(env_id, eps, sizes, parallel, n, reps, add)
 
     lines = [
         "# sp_gym benchmark results", "",
