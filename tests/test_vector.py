@@ -773,12 +773,12 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
         venv.close()
 
 
-@pytest.mark.parametrize("env_id, kwargs", [
-    (ARM, {"reward_weights": (0.3, 2e-3), "target_bonus": 1.5}),
-    (TOY, {"x_target": 0.7}),
-    (PLANT, {"x_target": 1.3}),
+@pytest.mark.parametrize("env_id, kwargs, spread", [
+    (ARM, {"reward_weights": (0.3, 2e-3), "target_bonus": 1.5}, 1.0),
+    (TOY, {"x_target": 0.7}, 1.0),
+    (PLANT, {"x_target": 1.3}, 0.1),  # its weights are 0.01 and 0.001
 ])
-def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kwargs):
+def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kwargs, spread):
     """Every env has a compiled reward kernel (so the workers compute the rewards), equal to
     its scalar ``_reward`` bit for bit."""
     env = gym.make(env_id, eps=1e-3, **kwargs).unwrapped
@@ -795,7 +795,7 @@ def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kw
         env._integrator.y[:] = y
         single.append(env._reward(a))
     np.testing.assert_array_equal(batch, single)
-    assert np.ptp(batch) > 0.1  # not constant
+    assert np.ptp(batch) > spread  # not constant
 
 
 def test_vector_env_takes_the_single_envs_tolerances():
