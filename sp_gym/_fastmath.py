@@ -41,10 +41,8 @@ _C6 = -1.13596475577881948265e-11
 
 
 @njit_inline
-def sincos(x: float) -> tuple[float, float]:
-    """``(sin(x), cos(x))`` to about 1 ulp, with one shared argument reduction."""
-    if not abs(x) < _REDUCE_LIMIT:  # also NaN and inf
-        return math.sin(x), math.cos(x)
+def _sincos_reduced(x: float) -> tuple[float, float, float]:
+    """``(sin r, cos r, k)`` with ``r = x - k pi/2``, ``|r| <= pi/4`` (valid for ``|x| < 8e5``)."""
     k = math.floor(x * _TWO_OVER_PI + 0.5)
     r = ((x - k * _PIO2_1) - k * _PIO2_2) - k * _PIO2_3
     z = r * r
@@ -53,6 +51,15 @@ def sincos(x: float) -> tuple[float, float]:
     hz = 0.5 * z
     w = 1.0 - hz
     c = w + (((1.0 - w) - hz) + poly)
+    return s, c, k
+
+
+@njit_inline
+def sincos(x: float) -> tuple[float, float]:
+    """``(sin(x), cos(x))`` to about 1 ulp, with one shared argument reduction."""
+    if not abs(x) < _REDUCE_LIMIT:  # also NaN and inf
+        return math.sin(x), math.cos(x)
+    s, c, k = _sincos_reduced(x)
     q = int(k) & 3
     if q == 0:
         return s, c
@@ -61,3 +68,27 @@ def sincos(x: float) -> tuple[float, float]:
     if q == 2:
         return -s, -c
     return -c, s
+
+
+@njit_inline
+def sincos_lanes(x: float) -> tuple[float, float]:
+    """:func:`sincos` without branches, for loops that the compiler vectorises across lanes.
+
+    Bit-identical to :func:`sincos` for ``|x| < 8e5`` (the quadrant is chosen by selects on the
+    float ``k mod 4`` instead of jumps on the integer); beyond that range, and for NaN or inf,
+    the result is meaningless and the caller must check ``in_reduce_range(x)`` and fall back.
+    """
+    s, c, k = _sincos_reduced(x)
+    q = k - 4.0 * math.floor(0.25 * k)  # k mod 4, exact in float
+    swap = (q == 1.0) | (q == 3.0)  # no short circuit: no branch
+    ss = c if swap else s
+    cc = s if swap else c
+    ss = -ss if q >= 2.0 else ss
+    cc = -cc if ((q == 1.0) | (q == 2.0)) else cc
+    return ss, cc
+
+
+@njit_inline
+def in_reduce_range(x: float) -> bool:
+    """Whether :func:`sincos_lanes` is valid at ``x`` (``|x| < 8e5``; False for NaN and inf)."""
+    return abs(x) < _REDUCE_LIMIT

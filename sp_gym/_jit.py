@@ -160,3 +160,42 @@ def njit_nocache(func: F) -> F:
 def is_compiled(func: Callable[..., Any]) -> bool:
     """Whether ``func`` is a numba dispatcher (as opposed to a plain Python function)."""
     return _numba is not None and isinstance(func, _numba.core.registry.CPUDispatcher)
+
+
+#: Kernels whose inner loop runs across lanes (envs) and is meant to be vectorised (SIMD) by the
+#: compiler: as :func:`njit`, with numpy's error model, so that a float division compiles to a
+#: plain instruction (Python's model tests every divisor for zero and raises, a branch that
+#: stops the vectoriser; numpy's gives inf/NaN as IEEE does).
+#: The NRT stays on here: ``numba.carray`` (the view of a :func:`stack_buffer`) needs it; the
+#: lane loops index their buffers and make no views, so it costs nothing there.
+def njit_lanes(func: F) -> F:
+    """Like :func:`njit` with ``error_model="numpy"`` and the NRT (see above)."""
+    if _numba is None:
+        return func
+    return _numba.njit(**{**_KERNEL_OPTIONS, "_nrt": True}, error_model="numpy")(func)  # type: ignore[return-value]
+
+
+if _numba is not None:
+    from numba import types as _types
+    from numba.core import cgutils as _cgutils
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def stack_buffer(typingctx: Any, size: Any) -> Any:  # noqa: ARG001
+        """A pointer to ``size`` float64 on the calling kernel's stack (``size`` a literal int).
+
+        Wrapped with ``numba.carray`` this gives a scratch array that the compiler knows cannot
+        alias any argument, so it vectorises loops that read and write it. (Through argument
+        arrays it needed one run-time overlap test per pair of pointers and gave up: "too many
+        memory checks needed".) Allocated once in the function's entry block.
+        """
+        if not isinstance(size, _types.IntegerLiteral):
+            return None
+        n = int(size.literal_value)
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:  # noqa: ARG001
+            return _cgutils.alloca_once(builder, context.get_value_type(_types.float64), size=n)
+
+        return _types.CPointer(_types.float64)(size), codegen
+else:  # pragma: no cover - without numba the lane kernels are never called
+    stack_buffer = None

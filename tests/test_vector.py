@@ -138,10 +138,32 @@ def test_one_batched_call_of_the_single_envs_stepper():
         return step_batch(Y, A, CTX, active, OUT)
 
     venv._step_batch = counting
+    # the arm's held-input steps take its lane-parallel stepper (same numbers, tests in
+    # test_arm_lanes.py); the generic one runs only for the envs that it hands back
+    kernel, lane_ok, fallback = venv._lanes
+    lane_calls = []
+
+    def counting_lanes(Y, A, CTX, active, OUT, ok, fb):
+        lane_calls.append(active.copy())
+        return kernel(Y, A, CTX, active, OUT, ok, fb)
+
+    venv._lanes = (counting_lanes, lane_ok, fallback)
     venv.reset(seed=0)
     for A in random_actions(venv.single_action_space, 4, 3, seed=1):
         venv.step(A)
-    assert len(calls) == 4  # one call per vector step, all envs at once
+    assert len(lane_calls) == 4  # one call per vector step, all envs at once
+    assert all(a.shape == (3,) and a.all() for a in lane_calls)
+    # the reduced model (eps = 0) is not the lane stepper's: the generic one steps it
+    assert (venv.eps == 0.0).any() and (venv.eps > 0.0).any()
+    assert len(calls) == 4 and all(np.array_equal(a, venv.eps == 0.0) for a in calls)
+    calls.clear()
+    venv.use_lanes = False  # the generic stepper alone
+    venv.set_feedback(None)
+    assert venv._lanes is None and venv._step_batch is step_batch
+    venv._step_batch = counting
+    for A in random_actions(venv.single_action_space, 4, 3, seed=2):
+        venv.step(A)
+    assert len(calls) == 4
     assert all(a.shape == (3,) and a.all() for a in calls)
 
 

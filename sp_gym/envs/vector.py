@@ -20,6 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from sp_gym import _codegen
+from sp_gym._jit import is_compiled
 from sp_gym.envs._parallel import ProcessBatchStepper
 from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
@@ -132,6 +133,7 @@ class SlowFastVectorEnv(VectorEnv):
                             f"{feedback.name!r} is plain Python")
         self.feedback = feedback
         self._step_batch = batch
+        lanes = self._lane_kernels(feedback)
         layout = Layout(self.system, feedback.params.shape[0])
         rtol = 0.0 if feedback is HOLD else self._rtol
         ctx = np.stack([
@@ -141,6 +143,15 @@ class SlowFastVectorEnv(VectorEnv):
             for e in self.eps])
         n_out = OUT_U + self.system.n_u
         out_rows = np.zeros((self.num_envs, n_out))
+        self._lanes = None
+        if lanes is not None:
+            lane_ok = lanes[1](ctx)
+            fallback = np.zeros(self.num_envs, dtype=bool)
+            if self._pool is not None:
+                lane_ok = self._pool.array("lane_ok", lane_ok.shape, np.bool_)
+                lane_ok[:] = lanes[1](ctx)
+                fallback = self._pool.array("fallback", fallback.shape, np.bool_)
+            self._lanes = (lanes[0], lane_ok, fallback)
         if self._pool is not None:
             self._pool_bound = False
             ref = _codegen.reference(batch)
@@ -156,6 +167,10 @@ class SlowFastVectorEnv(VectorEnv):
                 ctx = shared
                 out_rows = self._pool.array("OUT", out_rows.shape)
                 calls = [(ref, batch, ("Y", "A", "CTX", "active", "OUT"))]
+                if lanes is not None:  # the lane-parallel path, then the generic one for the rest
+                    calls = [(lanes[2], lanes[0],
+                              ("Y", "A", "CTX", "active", "OUT", "lane_ok", "fallback")),
+                             (ref, batch, ("Y", "A", "CTX", "fallback", "OUT"))]
                 self._R = None
                 rk = self._reward_kernel
                 rk_ref = None if rk is None else _codegen.reference(rk[0])
@@ -169,6 +184,22 @@ class SlowFastVectorEnv(VectorEnv):
         self.CTX = ctx
         #: every env's output block after its last step (the stepper copies it here)
         self._out = out_rows
+
+    #: Whether held-input steps use the system's lane-parallel stepper where it has one (same
+    #: results as the generic stepper, 3-4x cheaper for the arm; see :mod:`sp_gym._arm_lanes`).
+    #: Set before :meth:`set_feedback` (e.g. ``False`` to time or debug the generic path).
+    use_lanes: bool = True
+
+    def _lane_kernels(self, feedback: Feedback) -> tuple[Any, Any, str] | None:
+        """``(step_batch_hold, lane_params_ok, reference)`` of the system's lane-parallel
+        stepper if it applies (held inputs, compiled kernels), else ``None``."""
+        module = type(self.system).hold_lane_module
+        if feedback is not HOLD or module is None or not self.use_lanes:
+            return None
+        kernel = _codegen.resolve(f"{module}:step_batch_hold")
+        if not is_compiled(kernel):
+            return None
+        return kernel, _codegen.resolve(f"{module}:lane_params_ok"), f"{module}:step_batch_hold"
 
     @property
     def feedback_stats(self) -> np.ndarray:
@@ -243,6 +274,11 @@ class SlowFastVectorEnv(VectorEnv):
             self._A[:] = A
             self._active[:] = active
             self._pool.step()
+        elif self._lanes is not None:
+            kernel, lane_ok, fallback = self._lanes
+            kernel(self.Y, A, self.CTX, active, self._out, lane_ok, fallback)
+            if fallback.any():
+                self._step_batch(self.Y, A, self.CTX, fallback, self._out)
         else:
             self._step_batch(self.Y, A, self.CTX, active, self._out)
         # the info arrays below are columns of this fresh copy

@@ -156,20 +156,32 @@ def gravity(q1, q2, p):
 
 
 @njit_inline
-def _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out):
-    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included),
-    given the angles' sines and cosines; returns ``(m11, m12, m22, det M)`` for reuse."""
-    w1, w2 = x[2], x[3]
+def accel_scalars(w1, w2, tau1, tau2, s1, s2, c2, s12, p):
+    r""":math:`\dot\omega = M^{-1}(\tau - C\omega - G)` on scalars, given the angles' sines and
+    cosines: ``(dw1, dw2, m11, m12, m22, det M)``.
+
+    The one copy of the arm's rigid-body dynamics: the array kernels below and the lane-parallel
+    stepper (:mod:`sp_gym._arm_lanes`) both call it.
+    """
     m11, m12, m22 = _mass(c2, p)
     hc = -p[_M] * p[_L] * p[_LC] * s2
     g1, g2 = _gravity(s1, s12, p)
     r1 = tau1 - hc * (2.0 * w1 * w2 + w2 * w2) - g1
     r2 = tau2 + hc * w1 * w1 - g2
     det = m11 * m22 - m12 * m12
+    return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det, m11, m12, m22, det
+
+
+@njit_inline
+def _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out):
+    """``out = (w, M^{-1}(tau - C w - G))`` for external torques ``tau`` (damping included),
+    given the angles' sines and cosines; returns ``(m11, m12, m22, det M)`` for reuse."""
+    w1, w2 = x[2], x[3]
+    dw1, dw2, m11, m12, m22, det = accel_scalars(w1, w2, tau1, tau2, s1, s2, c2, s12, p)
     out[0] = w1
     out[1] = w2
-    out[2] = (m22 * r1 - m12 * r2) / det
-    out[3] = (m11 * r2 - m12 * r1) / det
+    out[2] = dw1
+    out[3] = dw2
     return m11, m12, m22, det
 
 
@@ -242,18 +254,38 @@ def n_constraints(p):
 
 
 @njit_inline
-def _constraint_values_trig(q1, q2, s1, c1, s12, c12, p, out):
-    out[0] = q1 - p[_QMIN1]
-    out[1] = p[_QMAX1] - q1
-    out[2] = q2 - p[_QMIN2]
-    out[3] = p[_QMAX2] - q2
+def end_effector_trig(s1, c1, s12, c12, p):
+    """:func:`end_effector` given the angles' sines and cosines."""
     l = p[_L]
-    px, py = l * (s1 + s12), -l * (c1 + c12)
-    r2 = p[_RADIUS] * p[_RADIUS]
+    return l * (s1 + s12), -l * (c1 + c12)
+
+
+@njit_inline
+def obstacle_distance(px, py, cx, cy, r2):
+    r""":math:`\|p - c\|^2 - r^2` for the end-effector position ``p`` and an obstacle at ``c``."""
+    dx = px - cx
+    dy = py - cy
+    return dx * dx + dy * dy - r2
+
+
+@njit_inline
+def obstacle_value(px, py, k, p):
+    r""":math:`\bar h_{4+k} = \|p - c_k\|^2 - r^2` at the end-effector position ``(px, py)``."""
+    return obstacle_distance(px, py, p[_C0 + 2 * k], p[_C0 + 2 * k + 1], p[_RADIUS] * p[_RADIUS])
+
+
+@njit_inline
+def joint_limit_values(q1, q2, p):
+    r"""The four joint-limit constraints :math:`\bar h_1, \ldots, \bar h_4`."""
+    return q1 - p[_QMIN1], p[_QMAX1] - q1, q2 - p[_QMIN2], p[_QMAX2] - q2
+
+
+@njit_inline
+def _constraint_values_trig(q1, q2, s1, c1, s12, c12, p, out):
+    out[0], out[1], out[2], out[3] = joint_limit_values(q1, q2, p)
+    px, py = end_effector_trig(s1, c1, s12, c12, p)
     for k in range(int(p[_NOBS])):
-        dx = px - p[_C0 + 2 * k]
-        dy = py - p[_C0 + 2 * k + 1]
-        out[4 + k] = dx * dx + dy * dy - r2
+        out[4 + k] = obstacle_value(px, py, k, p)
 
 
 @njit
@@ -489,6 +521,7 @@ class ArmSystem(SlowFastSystem):
     )
     default_alpha: ClassVar[float] = 10.0
     default_eta: ClassVar[float] = 0.1
+    hold_lane_module: ClassVar[str | None] = "sp_gym._arm_lanes"
 
     def __init__(self, params: ArmParams | None = None) -> None:
         super().__init__(params if params is not None else ArmParams())

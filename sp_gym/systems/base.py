@@ -151,6 +151,11 @@ class SlowFastSystem:
     n_u: ClassVar[int] = 0
     constraint_names: ClassVar[tuple[str, ...]] = ()
     kernels: ClassVar[SystemKernels]
+    #: Module of a lane-parallel (SIMD) batch stepper under held inputs, if the system has one:
+    #: it defines ``step_batch_hold`` and ``lane_params_ok`` (see :mod:`sp_gym._arm_lanes`),
+    #: which the vector env uses instead of the generic ``step_batch`` when no feedback law is
+    #: installed. ``None``: the generic stepper only.
+    hold_lane_module: ClassVar[str | None] = None
 
     def __init__(self, params: Any) -> None:
         self.params = params
