@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 import sp_gym  # noqa: F401
+from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.integrate import Integrator
 from sp_gym.safety.filters import CBFFilter, OSQPFilter, apply_filter, filter_feedback
 from sp_gym.systems import ArmSystem
@@ -83,10 +84,13 @@ def pd_actions_stepper(env: gym.Env) -> Callable[[int], None]:
 
 
 def vector_rows(env_id: str, eps: float, sizes: tuple[int, ...], parallel: tuple[int, ...],
-                n: int, reps: int, add: Callable[[str, str, str], None]) -> None:
+                n: int, reps: int, add: Callable[[str, str, str], None],
+                generic: tuple[tuple[int, int], ...] = ()) -> None:
     """Throughput of the native vector env of ``env_id`` (one process at each of ``sizes``, two
     processes at each of ``parallel``) against gymnasium's ``SyncVectorEnv`` of 16 envs, all
-    interleaved in one timing loop; random actions over the whole action space."""
+    interleaved in one timing loop; random actions over the whole action space. ``generic``:
+    ``(N, workers)`` configurations also timed with the lane-parallel stepper switched off
+    (``SlowFastVectorEnv.use_lanes = False``), as the ratio of the two."""
     name = env_id.split("/")[1]
     print(f"== {name} vector throughput (eps={eps:g}, random actions), env-steps/s")
     sync = gym.vector.SyncVectorEnv([lambda: gym.make(env_id, eps=eps) for _ in range(16)])
@@ -96,24 +100,35 @@ def vector_rows(env_id: str, eps: float, sizes: tuple[int, ...], parallel: tuple
     sync.step(sync_acts)
     loops: dict[str, tuple[Callable[[int], None], int]] = {
         "sync": (lambda i: sync.step(sync_acts), max(n // 4, 20))}
-    configs = [(size, 1) for size in sizes] + [(size, 2) for size in parallel]
+    configs = ([(size, 1, True) for size in sizes] + [(size, 2, True) for size in parallel]
+               + [(size, workers, False) for size, workers in generic])
     venvs = []
-    for size, workers in configs:
-        venv = gym.make_vec(env_id, num_envs=size, workers=workers,
-                            vectorization_mode="vector_entry_point", eps=eps)
+    for size, workers, lanes in configs:
+        SlowFastVectorEnv.use_lanes = lanes
+        try:
+            venv = gym.make_vec(env_id, num_envs=size, workers=workers,
+                                vectorization_mode="vector_entry_point", eps=eps)
+        finally:
+            SlowFastVectorEnv.use_lanes = True
         venv.reset(seed=0)
         acts = RNG.uniform(space.low, space.high, (size, space.shape[0]))
         venv.step(acts)
         venvs.append(venv)
-        loops[f"{size}/{workers}"] = ((lambda v, a: lambda i: v.step(a))(venv, acts),
-                                      max(5, min(2000, (VECTOR_STEPS * n) // size)))
+        loops[f"{size}/{workers}/{lanes}"] = ((lambda v, a: lambda i: v.step(a))(venv, acts),
+                                              max(5, min(2000, (VECTOR_STEPS * n) // size)))
     vec_t = time_interleaved(loops, reps)
     sync_rate = 16 / vec_t["sync"]
     add(f"SyncVectorEnv(16 x {name})", f"{sync_rate:,.0f}/s", "baseline")
-    for size, workers in configs:
-        rate = size / vec_t[f"{size}/{workers}"]
+    for size, workers, lanes in configs:
+        rate = size / vec_t[f"{size}/{workers}/{lanes}"]
         label = f"{name} native vector env, N={size}" + (f", workers={workers}" if workers > 1 else "")
-        add(label, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+        if lanes:
+            add(label, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
+        else:
+            fast = size / vec_t[f"{size}/{workers}/True"] if f"{size}/{workers}/True" in vec_t else math.nan
+            add(label + ", generic stepper (use_lanes=False)", f"{rate:,.0f}/s",
+                f"{rate / sync_rate:.1f}x SyncVectorEnv(16); lane-parallel stepper "
+                f"{fast / rate:.2f}x faster")
     for venv in venvs:
         venv.close()
     sync.close()
@@ -246,7 +261,8 @@ def main() -> None:
             ("sp_gym/ArmMotor-v0", 1e-3, arm_sizes, arm_parallel),
             ("sp_gym/Toy-v0", 0.1, small_sizes, small_parallel),
             ("sp_gym/PlantOptimizer-v0", 0.05, small_sizes, small_parallel)):
-        vector_rows(env_id, eps, sizes, parallel, n, reps, add)
+        generic = ((4096, 1), (4096, 2)) if env_id == "sp_gym/ArmMotor-v0" else ()
+        vector_rows(env_id, eps, sizes, parallel, n, reps, add, generic)
 
     lines = [
         "# sp_gym benchmark results", "",

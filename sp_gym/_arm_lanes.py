@@ -53,8 +53,7 @@ from sp_gym.integrate import (
 from sp_gym.systems import arm as _arm
 from sp_gym.systems.arm import (
     accel_scalars,
-    barrier,
-    constraint_values,
+    barrier_value_trig,
     end_effector_trig,
     joint_limit_values,
     obstacle_distance,
@@ -166,9 +165,9 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
     arg = carray(stack_buffer(64), (LANES,))
     bad = carray(stack_buffer(64), (LANES,))
     ob = carray(stack_buffer(10), (2 * MAX_OBSTACLES,))  # obstacle centres, +inf padded
+    tr = carray(stack_buffer(256), (4, LANES))  # the end state's sin q1, cos q1, sin, cos q12
     # per-lane scratch of the scalar tail (the generic kernels on small arrays)
     xv = carray(stack_buffer(8), (8,))
-    cv = carray(stack_buffer(64), (64,))
     gv = carray(stack_buffer(8), (8,))
     zv = carray(stack_buffer(8), (8,))
     # the common parameters and fast diagonal, from the first fast-path env
@@ -186,7 +185,6 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
     p = CTX[first, o_p:o_p + int(CTX[first, HDR_N_P])]
     d1, d2 = CTX[first, o_d], CTX[first, o_d + 1]
     n_obs = int(p[_NOBS])
-    n_c = 4 + n_obs
     for k in range(2 * MAX_OBSTACLES):
         ob[k] = p[_C0 + k] if k < 2 * n_obs else math.inf
     r2 = p[_RADIUS] * p[_RADIUS]
@@ -285,7 +283,29 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                 ly[3, e] = y4 if act else w2
                 ly[4, e] = z1n if act else i1
                 ly[5, e] = z2n if act else i2
-        # -- scatter, and the step's tail (as step and step_ctx) per lane ----------------------
+        # -- the end state's margins (as stage_margin) and its angles for the barrier ----------
+        for e in range(LANES):
+            act = lns[e] > 0.0
+            q1, q2 = ly[0, e], ly[1, e]
+            s1, c1 = sincos_lanes(q1)
+            s2, c2 = sincos_lanes(q2)
+            s12 = s1 * c2 + c1 * s2
+            c12 = c1 * c2 - s1 * s2
+            tr[0, e], tr[1, e], tr[2, e], tr[3, e] = s1, c1, s12, c12
+            mb, ma = best[e], arg[e]
+            v1, v2, v3, v4 = joint_limit_values(q1, q2, p)
+            mb, ma = _fold(v1, 0.0, mb, ma, act)
+            mb, ma = _fold(v2, 1.0, mb, ma, act)
+            mb, ma = _fold(v3, 2.0, mb, ma, act)
+            mb, ma = _fold(v4, 3.0, mb, ma, act)
+            px, py = end_effector_trig(s1, c1, s12, c12, p)
+            for k in range(MAX_OBSTACLES):
+                mb, ma = _fold(obstacle_distance(px, py, ob[2 * k], ob[2 * k + 1], r2), 4.0 + k,
+                               mb, ma, act)
+            best[e], arg[e] = mb, ma
+            fine = in_reduce_range(q1) & in_reduce_range(q2)
+            bad[e] = 1.0 if (act & (not fine)) else bad[e]
+        # -- scatter, and the rest of the step's tail (as step and step_ctx) per lane ----------
         for e in range(LANES):
             g = b0 + e
             if g >= n or not (active[g] and lane_ok[g]):
@@ -300,13 +320,9 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
             x = xv[:N_X]
             z = xv[N_X:N_Y]
             m, j = best[e], arg[e]
-            constraint_values(x, p, cv)  # the end state's margins
-            for c in range(n_c):
-                if cv[c] < m:
-                    m = cv[c]
-                    j = float(c)
             u = A[g]
-            hx = barrier(x, p, gv)
+            hx = barrier_value_trig(x[0], x[1], x[2], x[3], p, tr[0, e], tr[1, e], tr[2, e],
+                                    tr[3, e], gv)
             zt = zv[:N_Z]
             z_eq(x, u, p, zt)
             for i in range(N_Z):

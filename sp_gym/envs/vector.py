@@ -6,6 +6,13 @@ single env (its batched entry point), so there is no second copy of the physics.
 a scalar or one value per env, so one vector env runs a whole ``eps`` sweep. Autoreset follows
 gymnasium's ``NEXT_STEP`` mode; ``info`` holds arrays with the single env's keys (and ``_key``
 masks, as gymnasium's vector envs do).
+
+Held-input steps of a system with a lane-parallel stepper (the arm: ``hold_lane_module``) run
+through it instead: the same scheme and operations on the same physics kernels, with the loop
+across envs innermost so that the compiler vectorises it; results are bit-identical to the
+generic stepper (``tests/test_arm_lanes.py``) and it is 3-4x cheaper per env. Envs outside its
+domain are handed back to the generic stepper in the same step. ``use_lanes = False`` turns it
+off.
 """
 
 from __future__ import annotations

@@ -403,7 +403,20 @@ def reduced_affine_barrier(x, p, f0, G, grad):
 @njit_inline
 def _barrier_trig(x, p, grad, s1, c1, s12, c12):
     """:func:`barrier` given the angles' sines and cosines."""
-    q1, q2, w1, w2 = x[0], x[1], x[2], x[3]
+    return _barrier_core(x[0], x[1], x[2], x[3], p, grad, s1, c1, s12, c12, True)
+
+
+@njit_inline
+def barrier_value_trig(q1, q2, w1, w2, p, s1, c1, s12, c12, scratch):
+    """The value of :func:`barrier` alone (bit-identical to it), given the angles' sines and
+    cosines; ``scratch`` ``(4,)`` is not written (the gradient's slot)."""
+    return _barrier_core(q1, q2, w1, w2, p, scratch, s1, c1, s12, c12, False)
+
+
+@njit_inline
+def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
+    """The barrier's soft minimum, and with ``with_grad`` (a constant at each call site) its
+    gradient into ``grad``: the value does not depend on it."""
     gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]
     m = math.inf
     s = 0.0
@@ -423,10 +436,11 @@ def _barrier_trig(x, p, grad, s1, c1, s12, c12):
             hj = sign * w2 + gamma * v
             d0, d1, d2, d3 = 0.0, gamma * sign, 0.0, sign
         m, s, a, b = soft_min_update(m, s, hj, rho)
-        g0 = a * g0 + b * d0
-        g1 = a * g1 + b * d1
-        g2 = a * g2 + b * d2
-        g3 = a * g3 + b * d3
+        if with_grad:
+            g0 = a * g0 + b * d0
+            g1 = a * g1 + b * d1
+            g2 = a * g2 + b * d2
+            g3 = a * g3 + b * d3
     px, py = l * (s1 + s12), -l * (c1 + c12)
     j00, j01 = l * (c1 + c12), l * c12
     j10, j11 = l * (s1 + s12), l * s12
@@ -441,6 +455,8 @@ def _barrier_trig(x, p, grad, s1, c1, s12, c12):
         gb = 2.0 * (j01 * dx + j11 * dy)
         hj = ga * w1 + gb * w2 + gamma * v
         m, s, a, b = soft_min_update(m, s, hj, rho)
+        if not with_grad:
+            continue
         if a != 1.0:
             g0 *= a
             g1 *= a
@@ -454,10 +470,11 @@ def _barrier_trig(x, p, grad, s1, c1, s12, c12):
             g1 += b * (hab * w1 + hbb * w2 + gamma * gb)
             g2 += b * ga
             g3 += b * gb
-    grad[0] = g0 / s
-    grad[1] = g1 / s
-    grad[2] = g2 / s
-    grad[3] = g3 / s
+    if with_grad:
+        grad[0] = g0 / s
+        grad[1] = g1 / s
+        grad[2] = g2 / s
+        grad[3] = g3 / s
     return m - math.log(s) / rho
 
 
