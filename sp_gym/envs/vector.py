@@ -154,9 +154,10 @@ class SlowFastVectorEnv(VectorEnv):
         if lanes is not None:
             lane_ok = lanes[1](ctx)
             fallback = np.zeros(self.num_envs, dtype=bool)
-            if self._pool is not None:
-                lane_ok = self._pool.array("lane_ok", lane_ok.shape, np.bool_)
-                lane_ok[:] = lanes[1](ctx)
+            if self._pool is not None:  # the same masks in shared memory
+                ok = lane_ok
+                lane_ok = self._pool.array("lane_ok", ok.shape, np.bool_)
+                lane_ok[:] = ok
                 fallback = self._pool.array("fallback", fallback.shape, np.bool_)
             self._lanes = (lanes[0], lane_ok, fallback)
         if self._pool is not None:
