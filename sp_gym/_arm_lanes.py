@@ -90,6 +90,31 @@ def _fold(v, j, best, arg, act):
 
 
 @njit_inline
+def _angles_lanes(q1, q2):
+    """``(s1, c1, s2, c2, sin q12, cos q12)`` as :func:`sp_gym.systems.arm.angles`, branch-free."""
+    s1, c1 = sincos_lanes(q1)
+    s2, c2 = sincos_lanes(q2)
+    return s1, c1, s2, c2, s1 * c2 + c1 * s2, c1 * c2 - s1 * s2
+
+
+@njit_inline
+def _fold_constraints(q1, q2, s1, c1, s12, c12, p, ob, r2, act, best, arg):
+    """The nine constraint values at ``q`` folded into ``(best, arg)`` where ``act``, in
+    constraint order (as ``fold_margin`` over ``constraint_values``); the obstacle loop has a
+    constant trip count, so it is unrolled (unused slots of ``ob`` are +inf)."""
+    v1, v2, v3, v4 = joint_limit_values(q1, q2, p)
+    best, arg = _fold(v1, 0.0, best, arg, act)
+    best, arg = _fold(v2, 1.0, best, arg, act)
+    best, arg = _fold(v3, 2.0, best, arg, act)
+    best, arg = _fold(v4, 3.0, best, arg, act)
+    px, py = end_effector_trig(s1, c1, s12, c12, p)
+    for k in range(MAX_OBSTACLES):
+        best, arg = _fold(obstacle_distance(px, py, ob[2 * k], ob[2 * k + 1], r2), 4.0 + k,
+                          best, arg, act)
+    return best, arg
+
+
+@njit_inline
 def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best, arg, first,
            b20, b21, b30, b31):
     """One ETDRK4 stage of one lane at the stage state ``(x, z)``, as the generic stepper
@@ -100,10 +125,7 @@ def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best
     through), the margin folded over the nine constraints where ``act``, and whether both angles
     are inside the argument reduction's range. ``first`` is a constant at every call site.
     """
-    s1, c1 = sincos_lanes(x1)
-    s2, c2 = sincos_lanes(x2)
-    s12 = s1 * c2 + c1 * s2
-    c12 = c1 * c2 - s1 * s2
+    s1, c1, s2, c2, s12, c12 = _angles_lanes(x1, x2)
     b, ki, r, kw = p[_B], p[_KI], p[_R], p[_KW]
     dw1, dw2, m11, m12, m22, det = accel_scalars(x3, x4, ki * z1 - b * x3, ki * z2 - b * x4,
                                                  s1, s2, c2, s12, p)
@@ -112,15 +134,7 @@ def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best
         b20, b21, b30, b31 = kk * m22, -kk * m12, -kk * m12, kk * m11
     g1 = u1 - r * z1 - kw * x3
     g2 = u2 - r * z2 - kw * x4
-    v1, v2, v3, v4 = joint_limit_values(x1, x2, p)
-    best, arg = _fold(v1, 0.0, best, arg, act)
-    best, arg = _fold(v2, 1.0, best, arg, act)
-    best, arg = _fold(v3, 2.0, best, arg, act)
-    best, arg = _fold(v4, 3.0, best, arg, act)
-    px, py = end_effector_trig(s1, c1, s12, c12, p)
-    for k in range(MAX_OBSTACLES):  # constant trip count: unrolled (padding is +inf)
-        best, arg = _fold(obstacle_distance(px, py, ob[2 * k], ob[2 * k + 1], r2), 4.0 + k,
-                          best, arg, act)
+    best, arg = _fold_constraints(x1, x2, s1, c1, s12, c12, p, ob, r2, act, best, arg)
     ok = in_reduce_range(x1) & in_reduce_range(x2)
     return (x3, x4, dw1 - (b20 * z1 + b21 * z2), dw2 - (b30 * z1 + b31 * z2),
             (g1 - d1 * z1) * inv_eps, (g2 - d2 * z2) * inv_eps, b20, b21, b30, b31,
@@ -287,22 +301,10 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
         for e in range(LANES):
             act = lns[e] > 0.0
             q1, q2 = ly[0, e], ly[1, e]
-            s1, c1 = sincos_lanes(q1)
-            s2, c2 = sincos_lanes(q2)
-            s12 = s1 * c2 + c1 * s2
-            c12 = c1 * c2 - s1 * s2
+            s1, c1, _, _, s12, c12 = _angles_lanes(q1, q2)
             tr[0, e], tr[1, e], tr[2, e], tr[3, e] = s1, c1, s12, c12
-            mb, ma = best[e], arg[e]
-            v1, v2, v3, v4 = joint_limit_values(q1, q2, p)
-            mb, ma = _fold(v1, 0.0, mb, ma, act)
-            mb, ma = _fold(v2, 1.0, mb, ma, act)
-            mb, ma = _fold(v3, 2.0, mb, ma, act)
-            mb, ma = _fold(v4, 3.0, mb, ma, act)
-            px, py = end_effector_trig(s1, c1, s12, c12, p)
-            for k in range(MAX_OBSTACLES):
-                mb, ma = _fold(obstacle_distance(px, py, ob[2 * k], ob[2 * k + 1], r2), 4.0 + k,
-                               mb, ma, act)
-            best[e], arg[e] = mb, ma
+            best[e], arg[e] = _fold_constraints(q1, q2, s1, c1, s12, c12, p, ob, r2, act,
+                                                best[e], arg[e])
             fine = in_reduce_range(q1) & in_reduce_range(q2)
             bad[e] = 1.0 if (act & (not fine)) else bad[e]
         # -- scatter, and the rest of the step's tail (as step and step_ctx) per lane ----------

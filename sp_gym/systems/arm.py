@@ -243,9 +243,8 @@ def reduced_affine(x, p, f0, G):
 @njit_inline
 def end_effector(q1, q2, p):
     """:math:`p(q)` in metres."""
-    l = p[_L]
     s1, c1, _, _, s12, c12 = angles(q1, q2)
-    return l * (s1 + s12), -l * (c1 + c12)
+    return end_effector_trig(s1, c1, s12, c12, p)
 
 
 @njit
