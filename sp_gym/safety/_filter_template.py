@@ -3,16 +3,20 @@
 Free names: the system's ``reduced_affine`` kernel, the ``barrier`` and ``nominal`` kernels,
 ``model_barrier`` (the system's ``reduced_affine_barrier``, both at once, used by
 ``kernel_fused``), the dimensions ``n_x``, ``n_u``, the decorators ``jit`` and ``jit_inline``,
-and from :mod:`sp_gym.safety.filters` ``apply_filter`` and the ``_FP_*`` parameter offsets.
+and from :mod:`sp_gym.safety.filters` ``apply_filter_bounded`` and the ``_FP_*`` parameter offsets.
 """
 # ruff: noqa: F821
 # --- template body ---
 @jit_inline
 def _views(fp):
-    """The nominal's parameters and the scratch vectors packed in ``fp``."""
+    """The nominal's parameters, the input bounds and the scratch vectors packed in ``fp``."""
     n_nom = int(fp[_FP_NNOM])
     nom = fp[_FP_HEAD:_FP_HEAD + n_nom]
     o = _FP_HEAD + n_nom
+    lo = fp[o:o + n_u]
+    o += n_u
+    hi = fp[o:o + n_u]
+    o += n_u
     f0 = fp[o:o + n_x]
     o += n_x
     gmat = fp[o:o + n_x * n_u].reshape((n_x, n_u))
@@ -22,11 +26,13 @@ def _views(fp):
     ud = fp[o:o + n_u]
     o += n_u
     b = fp[o:o + n_u]
-    return nom, f0, gmat, grad, ud, b
+    o += n_u
+    t = fp[o:o + n_u]
+    return nom, f0, gmat, grad, ud, b, lo, hi, t
 
 
 @jit_inline
-def _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats):
+def _filter(h, f0, gmat, grad, ud, b, lo, hi, t, fp, u_out, stats):
     """The affine condition from ``h``, its gradient and the reduced model; the filter."""
     alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
     av = alpha * h - eta
@@ -37,7 +43,8 @@ def _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats):
         for i in range(n_x):
             acc += gmat[i, j] * grad[i]
         b[j] = acc
-    status, corr = apply_filter(av, b, ud, method, sigma, u_out)
+    status, corr = apply_filter_bounded(av, b, ud, method, sigma, fp[_FP_BOUNDED] != 0.0, lo, hi,
+                                        t, u_out)
     stats[0] += 1.0  # STAT_EVALS
     if status >= 1:
         stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
@@ -47,18 +54,18 @@ def _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats):
 @jit
 def kernel(x, z, a, p, fp, u_out, stats):
     """Stage feedback: nominal, then the CBF filter on the reduced model at ``x``."""
-    nom, f0, gmat, grad, ud, b = _views(fp)
+    nom, f0, gmat, grad, ud, b, lo, hi, t = _views(fp)
     nominal(x, a, p, nom, ud)
     reduced_affine(x, p, f0, gmat)
     h = barrier(x, p, grad)
-    _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats)
+    _filter(h, f0, gmat, grad, ud, b, lo, hi, t, fp, u_out, stats)
 
 
 @jit
 def kernel_fused(x, z, a, p, fp, u_out, stats):
     """:func:`kernel` with the reduced model and the barrier from one ``model_barrier`` call
     (bit-identical; the system's default barrier only)."""
-    nom, f0, gmat, grad, ud, b = _views(fp)
+    nom, f0, gmat, grad, ud, b, lo, hi, t = _views(fp)
     nominal(x, a, p, nom, ud)
     h = model_barrier(x, p, f0, gmat, grad)
-    _filter(h, f0, gmat, grad, ud, b, fp, u_out, stats)
+    _filter(h, f0, gmat, grad, ud, b, lo, hi, t, fp, u_out, stats)

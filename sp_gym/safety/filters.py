@@ -146,14 +146,117 @@ def apply_filter(a, b, u_des, method, sigma, u_out):
 
 
 @njit_inline
+def _clip(v, lo, hi):
+    """``min(max(v, lo), hi)``."""
+    return min(max(v, lo), hi)
+
+
+@njit_inline
+def _box_condition(a, b, t, lam, lo, hi):
+    """:math:`a + b^\\top \\mathrm{clip}(t + \\lambda b, lo, hi)`, non-decreasing in ``lam``."""
+    g = a
+    for i in range(t.shape[0]):
+        g += b[i] * _clip(t[i] + lam * b[i], lo[i], hi[i])
+    return g
+
+
+@njit_inline
+def project_halfspace_box(a, b, t, lo, hi, u_out):
+    """Exact Euclidean projection of ``t`` onto :math:`\\{u : a + b^\\top u \\ge 0,\\
+    lo \\le u \\le hi\\}`; returns whether that set is non-empty.
+
+    KKT: the projection is :math:`u(\\lambda) = \\mathrm{clip}(t + \\lambda b, lo, hi)` with the
+    smallest :math:`\\lambda \\ge 0` such that :math:`g(\\lambda) = a + b^\\top u(\\lambda) \\ge 0`.
+    ``g`` is continuous, non-decreasing and piecewise affine with a kink where a coordinate
+    reaches a bound, so the breakpoints are walked in increasing order and the root is
+    interpolated on its segment (at most ``2 n_u`` segments; no allocation, no iteration to a
+    tolerance). Where the set is empty, ``u_out`` is the box's maximiser of the condition (the
+    least-violating input in the box; coordinates with ``b_i = 0`` stay at ``clip(t_i)``).
+    ``t`` and ``u_out`` must not alias.
+    """
+    n = t.shape[0]
+    g0 = _box_condition(a, b, t, 0.0, lo, hi)
+    if g0 >= 0.0:
+        for i in range(n):
+            u_out[i] = _clip(t[i], lo[i], hi[i])
+        return True
+    g_max = a
+    for i in range(n):
+        u_out[i] = _clip(t[i], lo[i], hi[i])
+        if b[i] > 0.0:
+            u_out[i] = hi[i]
+        elif b[i] < 0.0:
+            u_out[i] = lo[i]
+        g_max += b[i] * u_out[i]
+    if not g_max >= 0.0:
+        return False  # u_out: the least-violating input in the box
+    lam0 = 0.0
+    while True:
+        nxt = math.inf
+        for i in range(n):
+            if b[i] != 0.0:
+                k_lo = (lo[i] - t[i]) / b[i]
+                k_hi = (hi[i] - t[i]) / b[i]
+                if lam0 < k_lo < nxt:
+                    nxt = k_lo
+                if lam0 < k_hi < nxt:
+                    nxt = k_hi
+        if nxt == math.inf:
+            return True  # only rounding gets here: u_out is the maximiser, g_max >= 0
+        g1 = _box_condition(a, b, t, nxt, lo, hi)
+        if g1 >= 0.0:
+            lam = lam0 + (-g0) * (nxt - lam0) / (g1 - g0)
+            for i in range(n):
+                u_out[i] = _clip(t[i] + lam * b[i], lo[i], hi[i])
+            return True
+        lam0, g0 = nxt, g1
+
+
+@njit_inline
+def apply_filter_bounded(a, b, u_des, method, sigma, bounded, lo, hi, t, u_out):
+    """:func:`apply_filter`, then (``bounded``) the input bounds ``lo <= u <= hi``.
+
+    The bounded input is the exact projection (:func:`project_halfspace_box`) onto
+    :math:`\\{a + b^\\top u \\ge 0\\} \\cap [lo, hi]` of ``u_des`` for ``qp`` (the exact
+    box-constrained CBF-QP) and of the smooth filter's output for the smooth methods (unchanged
+    where that output lies in the box). Where no input in the box satisfies the condition, the
+    least-violating input in the box, status ``INFEASIBLE``; a ``FALLBACK`` returns the nominal
+    saturated to the box. ``t`` is scratch of ``n_u`` entries. Unbounded, bit-identical to
+    :func:`apply_filter`.
+    """
+    status, corr = apply_filter(a, b, u_des, method, sigma, u_out)
+    if not bounded:
+        return status, corr
+    n = u_des.shape[0]
+    if status == 3:
+        for i in range(n):
+            u_out[i] = _clip(u_des[i], lo[i], hi[i])
+    else:
+        for i in range(n):
+            t[i] = u_des[i] if method == 0 else u_out[i]
+        if project_halfspace_box(a, b, t, lo, hi, u_out):
+            status = 0
+            for i in range(n):
+                if u_out[i] != u_des[i]:
+                    status = 1
+        else:
+            status = 2
+    corr = 0.0
+    for i in range(n):
+        corr += (u_out[i] - u_des[i]) ** 2
+    return status, math.sqrt(corr)
+
+
+@njit_inline
 def action_nominal(x, a, p, nom, out):
     """The default nominal: the action itself, ``u_des = a``."""
     for i in range(out.shape[0]):
         out[i] = a[i]
 
 
-# Layout of a filter feedback's parameter vector.
-_FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_HEAD = 0, 1, 2, 3, 4, 5
+# Layout of a filter feedback's parameter vector: the header, the nominal's parameters, then the
+# input bounds (lo, hi) and scratch vectors (see the template's ``_views``).
+_FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_BOUNDED, _FP_HEAD = 0, 1, 2, 3, 4, 5, 6
 
 
 @njit
@@ -184,7 +287,8 @@ def _build_filter_kernel(system_type: type[SlowFastSystem], barrier: Callable[..
                                   else _no_model_barrier)}
     constants = {"n_x": system_type.n_x, "n_u": system_type.n_u}
     shared = {name: f"sp_gym.safety.filters:{name}" for name in (
-        "apply_filter", "_FP_ALPHA", "_FP_ETA", "_FP_SIGMA", "_FP_METHOD", "_FP_NNOM", "_FP_HEAD")}
+        "apply_filter_bounded", "_FP_ALPHA", "_FP_ETA", "_FP_SIGMA", "_FP_METHOD", "_FP_NNOM",
+        "_FP_BOUNDED", "_FP_HEAD")}
     mod = _codegen.instantiate("sp_gym.safety._filter_template", bindings, constants, shared)
     return mod.kernel_fused if fused else mod.kernel
 
@@ -196,7 +300,7 @@ def filter_feedback(system: SlowFastSystem, method: str = "qp", alpha: float | N
                     eta: float | None = None, sigma: float = 0.1,
                     barrier: Callable[..., Any] | None = None,
                     nominal: Callable[..., Any] | None = None,
-                    nominal_params: Any = ()) -> Feedback:
+                    nominal_params: Any = (), u_min: Any = None, u_max: Any = None) -> Feedback:
     """A compiled stage feedback ``u = filter(x, nominal(x, a))`` on the reduced model.
 
     Args:
@@ -209,8 +313,12 @@ def filter_feedback(system: SlowFastSystem, method: str = "qp", alpha: float | N
         nominal: a compiled kernel ``nominal(x, a, p, nominal_params, out)`` producing
             :math:`u_{des}` (default: the action, :func:`action_nominal`).
         nominal_params: float parameters passed to ``nominal``.
+        u_min, u_max: input bounds (see :func:`check_bounds`; default ``None``: unbounded, as in
+            the paper's experiments). Bounded, the input is the exact projection onto the
+            condition's half-space within the box (:func:`apply_filter_bounded`).
     """
     method_code, alpha, eta, sigma = check_filter_args(system, method, alpha, eta, sigma)
+    bounds = check_bounds(system.n_u, u_min, u_max)
     barrier = barrier if barrier is not None else type(system).kernels.barrier
     nominal = nominal if nominal is not None else action_nominal
     key = (type(system), barrier, nominal)
@@ -218,14 +326,45 @@ def filter_feedback(system: SlowFastSystem, method: str = "qp", alpha: float | N
         _KERNELS[key] = _build_filter_kernel(type(system), barrier, nominal)
     nom = np.asarray(nominal_params, dtype=np.float64).reshape(-1)
     n_x, n_u = system.n_x, system.n_u
-    scratch = 2 * n_x + n_x * n_u + 2 * n_u
-    fp = np.concatenate([[alpha, eta, sigma, method_code, nom.shape[0]], nom, np.zeros(scratch)])
+    scratch = 2 * n_x + n_x * n_u + 3 * n_u
+    lo, hi = bounds if bounds is not None else (np.zeros(n_u), np.zeros(n_u))
+    fp = np.concatenate([[alpha, eta, sigma, method_code, nom.shape[0], bounds is not None], nom,
+                         lo, hi, np.zeros(scratch)])
+    own_barrier = barrier is type(system).kernels.barrier
     return Feedback(
-        _KERNELS[key], fp, f"cbf-{method}",
+        _KERNELS[key], fp, f"cbf-{method}" + ("-bounded" if bounds is not None else ""),
         factory=filter_feedback,
-        factory_args=(system, method, alpha, eta, sigma, barrier if barrier is not type(system).kernels.barrier else None,
-                      nominal if nominal is not action_nominal else None, tuple(nom.tolist())),
+        factory_args=(system, method, alpha, eta, sigma, None if own_barrier else barrier,
+                      nominal if nominal is not action_nominal else None, tuple(nom.tolist()),
+                      None if bounds is None else tuple(lo.tolist()),
+                      None if bounds is None else tuple(hi.tolist())),
     )
+
+
+def check_bounds(n_u: int, u_min: Any, u_max: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """Validate input bounds ``u_min <= u <= u_max``; ``(lo, hi)`` of shape ``(n_u,)`` or ``None``.
+
+    ``u_max`` is a number or ``n_u`` numbers; ``u_min`` defaults to ``-u_max``. Both ``None``:
+    unbounded. An infinite bound is allowed on one side; ``lo < hi`` everywhere.
+    """
+    if u_max is None and u_min is None:
+        return None
+    if u_max is None:
+        raise InvalidParameterError(
+            f"u_min={u_min!r} needs u_max too (u_max alone gives symmetric bounds)")
+    try:
+        hi = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n_u,)).copy()
+        lo = -hi if u_min is None else np.broadcast_to(
+            np.asarray(u_min, dtype=np.float64), (n_u,)).copy()
+    except (TypeError, ValueError):
+        raise InvalidParameterError(
+            f"input bounds must be numbers or {n_u} numbers each, got u_min={u_min!r}, "
+            f"u_max={u_max!r}") from None
+    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or not np.all(lo < hi):
+        raise InvalidParameterError(
+            f"input bounds need u_min < u_max (not NaN) for every input, got u_min={lo.tolist()}, "
+            f"u_max={hi.tolist()}")
+    return lo, hi
 
 
 def check_filter_args(system: SlowFastSystem, method: str, alpha: float | None,
@@ -266,6 +405,8 @@ class CBFFilter:
         method: ``"qp"``, ``"half_sontag"`` or ``"softplus"``.
         alpha, eta, sigma: as :func:`filter_feedback`.
         barrier: optional Python callable ``x -> (h, grad h)``; checked at construction.
+        u_min, u_max: optional input bounds (:func:`check_bounds`; default unbounded); bounded,
+            the input is the exact projection of :func:`apply_filter_bounded`.
 
     Example:
         >>> from sp_gym.systems import ToySystem
@@ -277,14 +418,22 @@ class CBFFilter:
 
     def __init__(self, system: SlowFastSystem, method: str = "qp", alpha: float | None = None,
                  eta: float | None = None, sigma: float = 0.1,
-                 barrier: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None) -> None:
+                 barrier: Callable[[np.ndarray], tuple[float, np.ndarray]] | None = None,
+                 u_min: Any = None, u_max: Any = None) -> None:
         self.system = system
         self.method = method
         self._code, self.alpha, self.eta, self.sigma = check_filter_args(
             system, method, alpha, eta, sigma)
+        self.bounds = check_bounds(system.n_u, u_min, u_max)
+        n_u = system.n_u
+        self._lo, self._hi = self.bounds if self.bounds is not None else (np.zeros(n_u),) * 2
+        self._scratch = np.empty(n_u)
         self.barrier = barrier
         if barrier is not None:
             check_barrier(barrier, system)
+
+    def reset(self) -> None:
+        """Nothing to forget (the closed forms keep no state between calls)."""
 
     def condition(self, x: Any) -> tuple[float, np.ndarray]:
         """``(a(x), b(x))``."""
@@ -297,7 +446,9 @@ class CBFFilter:
             raise InvalidParameterError(
                 f"u_des must have shape ({self.system.n_u},), got {np.shape(u_des)}")
         u = np.empty_like(ud)
-        status, corr = apply_filter(a, b, ud, self._code, self.sigma, u)
+        status, corr = apply_filter_bounded(a, b, ud, self._code, self.sigma,
+                                            self.bounds is not None, self._lo, self._hi,
+                                            self._scratch, u)
         return FilterResult(u, FilterStatus(status), float(corr), float(a + b @ u))
 
 
@@ -364,14 +515,16 @@ class OSQPFilter:
     Args:
         system: the slow-fast system.
         alpha, eta: the condition's gain and margin.
-        u_max: optional symmetric input bound (scalar or per input).
+        u_max: optional input bound (scalar or per input); ``u_min`` (default ``-u_max``) the
+            lower one (:func:`check_bounds`).
         components: ``True`` (default) enforces one condition per barrier component (the
             system's ``barrier_components``, e.g. the arm's 9 HOCBFs without aggregation);
             ``False`` the aggregated barrier only.
     """
 
     def __init__(self, system: SlowFastSystem, alpha: float | None = None,
-                 eta: float | None = None, u_max: Any = None, components: bool = True) -> None:
+                 eta: float | None = None, u_max: Any = None, components: bool = True,
+                 u_min: Any = None) -> None:
         import osqp
         import scipy.sparse as sp  # osqp depends on scipy
 
@@ -380,14 +533,9 @@ class OSQPFilter:
         self.components = bool(components)
         n_u = system.n_u
         self.n_c = system.n_constraints if self.components else 1
-        if u_max is None:
-            self.u_max = None
-        else:
-            um = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n_u,)).copy()
-            if not np.all(np.isfinite(um)) or np.any(um <= 0):
-                raise InvalidParameterError(f"u_max must be finite and > 0, got {u_max!r}")
-            self.u_max = um
-        n_b = 0 if self.u_max is None else n_u
+        bounds = check_bounds(n_u, u_min, u_max)
+        self.u_min, self.u_max = (None, None) if bounds is None else bounds
+        n_b = 0 if bounds is None else n_u
         self._n_rows = self.n_c + n_b
         a_dense = np.ones((self._n_rows, n_u))
         if n_b:
@@ -396,13 +544,13 @@ class OSQPFilter:
         self._l = np.full(self._n_rows, -np.inf)
         self._u = np.full(self._n_rows, np.inf)
         if n_b:
-            self._l[self.n_c:] = -self.u_max
+            self._l[self.n_c:] = self.u_min
             self._u[self.n_c:] = self.u_max
         settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
                         warm_starting=True, max_iter=20000)
-        self._prob = osqp.OSQP()
-        self._prob.setup(sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern,
-                         self._l.copy(), self._u.copy(), **settings)
+        self._setups: list[tuple[tuple[Any, ...], dict[str, Any]]] = [
+            ((sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern, self._l.copy(),
+              self._u.copy()), settings)]
         # least-violation problem in (u, s)
         n_s = self.n_c
         p2 = sp.block_diag([2e-6 * np.eye(n_u), 1e-9 * np.eye(n_s)], format="csc")
@@ -417,18 +565,31 @@ class OSQPFilter:
         self._mask2[: self.n_c, :n_u] = True
         l2 = np.concatenate([self._l, np.zeros(n_s)])
         u2 = np.concatenate([self._u, np.full(n_s, np.inf)])
-        self._prob2 = osqp.OSQP()
         # the least-violation problem is nearly an LP: looser tolerances, more iterations
         settings2 = dict(settings, eps_abs=1e-7, eps_rel=1e-7, max_iter=100000)
-        self._prob2.setup(p2, np.concatenate([np.zeros(n_u), np.ones(n_s)]), self._a2_pattern,
-                          l2, u2, **settings2)
+        self._setups.append(((p2, np.concatenate([np.zeros(n_u), np.ones(n_s)]),
+                              self._a2_pattern, l2.copy(), u2.copy()), settings2))
         self._l2, self._u2 = l2, u2
+        self.reset()
         self.n_solves = 0
         self.n_infeasible = 0
         self.n_failed = 0
         self._solved = osqp.SolverStatus.OSQP_SOLVED if hasattr(osqp, "SolverStatus") else 1
         if not hasattr(osqp, "SolverStatus"):  # pragma: no cover - osqp < 1.0
             raise SolverError("OSQPFilter needs osqp >= 1.0")
+
+    def reset(self) -> None:
+        """Set both QPs up afresh: forget OSQP's warm start and adapted step size.
+
+        OSQP solves to a tolerance from its warm start, so without this an episode's inputs
+        would depend on the episodes before it; the filter wrapper calls it on every ``reset``
+        (same seed, same results).
+        """
+        import osqp
+
+        self._prob, self._prob2 = osqp.OSQP(), osqp.OSQP()
+        for prob, (args, settings) in zip((self._prob, self._prob2), self._setups, strict=True):
+            prob.setup(*args, **settings)
 
     def conditions(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(a (N,), B (N, n_u))`` of the enforced conditions at ``x``."""
@@ -458,7 +619,7 @@ class OSQPFilter:
             self.n_failed += 1
             return FilterResult(ud.copy(), FilterStatus.FALLBACK, 0.0, float("nan"))
         residual0 = float(np.min(a + bmat @ ud))
-        in_box = self.u_max is None or bool(np.all(np.abs(ud) <= self.u_max))
+        in_box = self.u_max is None or bool(np.all((self.u_min <= ud) & (ud <= self.u_max)))
         if residual0 >= 0.0 and in_box:
             return FilterResult(ud.copy(), FilterStatus.SOLVED, 0.0, residual0)
         dense = np.zeros((self._n_rows, n_u))
@@ -475,7 +636,7 @@ class OSQPFilter:
                                 float(np.min(a + bmat @ u)))
         # infeasible (or not solved): least-violating input
         if not np.any(bmat):  # no input changes any condition: all violate equally
-            u = ud.copy() if self.u_max is None else np.clip(ud, -self.u_max, self.u_max)
+            u = ud.copy() if self.u_max is None else np.clip(ud, self.u_min, self.u_max)
             self.n_infeasible += 1
             return FilterResult(u, FilterStatus.INFEASIBLE, float(np.linalg.norm(u - ud)),
                                 float(np.min(a + bmat @ u)))
@@ -496,6 +657,6 @@ class OSQPFilter:
             return FilterResult(u, FilterStatus.INFEASIBLE, float(np.linalg.norm(u - ud)),
                                 float(np.min(a + bmat @ u)))
         self.n_failed += 1
-        u = ud.copy() if self.u_max is None else np.clip(ud, -self.u_max, self.u_max)
+        u = ud.copy() if self.u_max is None else np.clip(ud, self.u_min, self.u_max)
         return FilterResult(u, FilterStatus.FALLBACK, float(np.linalg.norm(u - ud)),
                             float(np.min(a + bmat @ u)))
