@@ -339,43 +339,68 @@ class Integrator:
         self.y = np.zeros(system.n_x + system.n_z)
         self.x = self.y[: system.n_x]
         self.z = self.y[system.n_x:]
+        self._slots: dict[int, tuple[Any, ...]] = {}
         self.set_feedback(feedback)
 
+    #: How many feedback laws keep their context (see :meth:`set_feedback`).
+    MAX_CONTEXTS = 8
+
     def set_feedback(self, feedback: Feedback) -> None:
-        """Install the stage feedback law (compiles the stepper on first use of a law)."""
-        self.feedback = feedback
-        self._step, _ = get_stepper(self.system, feedback)
-        self.layout = Layout(self.system, feedback.params.shape[0])
-        rtol = 0.0 if feedback is HOLD else self.rtol
-        self.ctx = self.layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params,
-                                   rtol, self.atol)
-        o = self.layout.offsets["out"]
-        self.out = self.ctx[o:o + OUT_U + self.system.n_u]
-        self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]
-        self.u = self.out[OUT_U:]
+        """Install the stage feedback law (compiles the stepper on first use of a law).
+
+        Each law keeps its own context (parameters, scratch, adaptive sub-step, output block)
+        while it is among the last :attr:`MAX_CONTEXTS` installed, so switching back and forth
+        (a wrapper installing its filter for the duration of its own ``step``) is cheap and
+        leaves each law's closed loop exactly as it was.
+        """
+        slot = self._slots.pop(id(feedback), None)
+        if slot is None or slot[0] is not feedback:
+            step, _ = get_stepper(self.system, feedback)
+            layout = Layout(self.system, feedback.params.shape[0])
+            rtol = 0.0 if feedback is HOLD else self.rtol
+            ctx = layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params,
+                             rtol, self.atol)
+            o = layout.offsets["out"]
+            out = ctx[o:o + OUT_U + self.system.n_u]
+            slot = (feedback, step, layout, ctx, out, out[OUT_STATS:OUT_STATS + N_STATS],
+                    out[OUT_U:])
+        self._slots[id(feedback)] = slot  # most recent last
+        while len(self._slots) > self.MAX_CONTEXTS:
+            del self._slots[next(iter(self._slots))]
+        self.feedback, self._step, self.layout, self.ctx, self.out, self.stats, self.u = slot
+
+    def set_tolerances(self, rtol: float, atol: float) -> None:
+        """Change the adaptive sub-stepping's tolerances; every law's context is rebuilt."""
+        self.rtol, self.atol = float(rtol), float(atol)
+        feedback = self.feedback
+        self._slots.clear()
+        self.set_feedback(feedback)
 
     def reset_adaptation(self) -> None:
-        """Forget the adaptive sub-step carried over from earlier steps (call at episode start,
-        so that an episode never depends on the previous one)."""
-        self.ctx[ADAPT_H_LAST] = 0.0
+        """Forget the adaptive sub-step carried over from earlier steps, for every installed
+        law (call at episode start, so that an episode never depends on the previous one)."""
+        for slot in self._slots.values():
+            slot[3][ADAPT_H_LAST] = 0.0
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        del state["_step"]  # compiled closures are rebuilt, not pickled
-        for view in ("x", "z", "out", "stats", "u"):
-            del state[view]
+        # compiled closures and views are rebuilt, not pickled; only the current law's context
+        # travels (the others are rebuilt fresh when installed again)
+        for name in ("_step", "_slots", "x", "z", "out", "stats", "u"):
+            del state[name]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-        self._step, _ = get_stepper(self.system, self.feedback)
         n_x = self.system.n_x
         self.x = self.y[:n_x]
         self.z = self.y[n_x:]
+        step, _ = get_stepper(self.system, self.feedback)
         o = self.layout.offsets["out"]
-        self.out = self.ctx[o:o + OUT_U + self.system.n_u]
-        self.stats = self.out[OUT_STATS:OUT_STATS + N_STATS]
-        self.u = self.out[OUT_U:]
+        out = self.ctx[o:o + OUT_U + self.system.n_u]
+        self._slots = {id(self.feedback): (self.feedback, step, self.layout, self.ctx, out,
+                                           out[OUT_STATS:OUT_STATS + N_STATS], out[OUT_U:])}
+        self.set_feedback(self.feedback)
 
     def step(self, a: np.ndarray) -> bool:
         """Advance ``self.y`` in place under action ``a``; return whether the state is finite.

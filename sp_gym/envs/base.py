@@ -58,10 +58,19 @@ def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, flo
     return float(margins[j]), j, system.barrier(x)[0]
 
 
+#: The largest ``substeps`` accepted: 10 000 ETDRK4 sub-steps per control period is already
+#: far finer than any accuracy needs (the defaults are 5-10; smaller ``eps`` raises the count
+#: by itself), and a larger one would make every step take seconds to hours.
+MAX_SUBSTEPS = 10_000
+
+
 def check_substeps(substeps: Any) -> int:
-    """Validate a sub-step count: an integer ``>= 1``."""
-    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise InvalidParameterError(f"substeps must be an integer >= 1, got {substeps!r}")
+    """Validate a sub-step count: an integer in ``[1, MAX_SUBSTEPS]``."""
+    if (isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer))
+            or not 1 <= substeps <= MAX_SUBSTEPS):
+        raise InvalidParameterError(
+            f"substeps must be an integer from 1 to {MAX_SUBSTEPS} (the minimum number of "
+            f"sub-steps per control period; defaults are 5-10), got {substeps!r}")
     return int(substeps)
 
 
@@ -119,6 +128,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._action_shape: tuple[int, ...] = (system.n_u,)
         self._renderer: Any = None
         self._last_info: dict[str, Any] = {}
+        self._action_filter: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+        #: The last validated action that reached :meth:`step` (float64, env units).
+        self.last_action = np.zeros(system.n_u)
 
     # -- public attributes ---------------------------------------------------------------------
     @property
@@ -159,9 +171,22 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"set_feedback expects an sp_gym.integrate.Feedback or None, got {type(feedback)!r};"
                 " wrap a Python callable with sp_gym.integrate.python_feedback"
             )
-        y = self._integrator.y.copy()
         self._integrator.set_feedback(feedback)
-        self._integrator.y[:] = y
+
+    @property
+    def action_filter(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
+        """The per-step action filter (see :meth:`set_action_filter`), or ``None``."""
+        return self._action_filter
+
+    def set_action_filter(self, fn: Callable[[np.ndarray, np.ndarray], np.ndarray] | None) -> None:
+        """Install a function ``u = fn(x, a)`` applied once per step to the validated action
+        ``a`` (env units) at the slow state ``x`` of the step's start; ``u`` is then held for the
+        step (sample-and-hold). ``None`` removes it. The safety-filter wrapper's ``rate="step"``
+        installs one for the duration of its own ``step``. The reward is computed on ``a``.
+        """
+        if fn is not None and not callable(fn):
+            raise TypeError(f"set_action_filter expects a callable (x, a) -> u or None, got {fn!r}")
+        self._action_filter = fn
 
     def set_eps(self, eps: float) -> None:
         """Change the timescale parameter (e.g. per episode); the state and feedback law stay."""
@@ -177,10 +202,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     def set_tolerances(self, rtol: float, atol: float | None = None) -> None:
         """Tolerances of the adaptive sub-stepping under a feedback law (``rtol=0``: fixed)."""
         it = self._integrator
-        it.rtol = check_finite_positive("rtol", rtol, allow_zero=True)
-        if atol is not None:
-            it.atol = check_finite_positive("atol", atol)
-        self.set_feedback(it.feedback)
+        rtol = check_finite_positive("rtol", rtol, allow_zero=True)
+        atol = it.atol if atol is None else check_finite_positive("atol", atol)
+        it.set_tolerances(rtol, atol)
 
     def _check_eps_allowed(self, eps: float) -> None:
         """Hook: subclasses may restrict ``eps`` (e.g. the exact-QP plant needs ``eps = 0``)."""
@@ -225,7 +249,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         a = self._check_action(action)
         it = self._integrator
         self._y_prev[:] = it.y
-        finite = it.step(a)  # False also beyond float32's range (see the stepper)
+        self.last_action = a
+        finite = it.step(a if self._action_filter is None else self._action_filter(it.x, a))  # False also beyond float32's range (see the stepper)
         out = it.out
         if not finite:
             it.y[:] = self._y_prev
