@@ -4,8 +4,8 @@ experiment (acceptance).
 * construction errors of both wrappers;
 * ``rate="stage"``: the filter is the env's inner feedback, re-evaluated at every integrator
   stage (checked with a stub system whose Python dynamics kernels record every ``(x, u)``);
-  ``rate="step"``: the env receives ``CBFFilter(x, a).u`` and holds it (stub env recording its
-  actions; exact for the toy's reduced model ``x' = u``);
+  ``rate="step"``: the env applies ``CBFFilter(x, a).u`` and holds it (stub env recording its
+  actions; exact for the toy's reduced model ``x' = u``); both within the action space;
 * the ``info`` keys, vectorisation (``gym.make``, SB3 ``DummyVecEnv`` / ``SubprocVecEnv``,
   gymnasium ``SyncVectorEnv``) and pickling, on the toy and the arm;
 * ``SafetyMonitor`` against a scripted toy episode whose violations are computed here from
@@ -45,8 +45,11 @@ FILTER_DEFAULTS = {TOY: (1.0, 0.1), ARM: (10.0, 0.1)}  # (alpha, eta) of DESIGN 
 
 
 def reference_filter(env: gym.Env, method: str = "qp", sigma: float = 0.1) -> CBFFilter:
+    """The filter the wrapper applies by default: bounded by the base env's action space."""
     alpha, eta = FILTER_DEFAULTS[env.spec.id if env.spec else TOY]
-    return CBFFilter(env.unwrapped.system, method, alpha, eta, sigma)
+    space = env.unwrapped.action_space
+    return CBFFilter(env.unwrapped.system, method, alpha, eta, sigma, u_min=space.low,
+                     u_max=space.high)
 
 
 def _resid(system, x, u, alpha, eta) -> float:
@@ -68,7 +71,10 @@ def _resid(system, x, u, alpha, eta) -> float:
     ({"alpha": -1.0}, "alpha"),
     ({"rate": "bogus"}, "bogus"),
     ({"rate": "continuous"}, "rate"),
-    ({"method": "qp", "u_max": 10.0}, "u_max"),
+    ({"method": "qp", "u_max": "bogus"}, "u_max"),
+    ({"method": "qp", "u_min": -1.0}, "u_min"),
+    ({"method": "half_sontag", "u_max": [1.0, 2.0, 3.0]}, "bounds"),
+    ({"method": "qp", "u_min": 2.0, "u_max": 1.0}, "u_min < u_max"),
     ({"method": "osqp", "u_max": -1.0}, "u_max"),
     ({"barrier": lambda x: (1.0, np.zeros(3))}, "shape"),
     ({"barrier": lambda x: 1.0}, "barrier"),
@@ -111,7 +117,8 @@ def test_monitor_accepts_the_plant() -> None:
 def test_stage_rate_installs_the_filter_as_inner_feedback(env_id: str, method: str) -> None:
     env = CBFSafetyFilter(gym.make(env_id, eps=0.02), method=method, rate="stage")
     base = env.unwrapped
-    assert base.feedback is not HOLD and method in base.feedback.name
+    assert base.feedback is HOLD  # installed only for the duration of the wrapper's step
+    assert method in env._feedback.name
     env.reset(seed=1)
     flt = reference_filter(env, method)
     rng = np.random.default_rng(0)
@@ -136,10 +143,9 @@ def test_stage_rate_installs_the_filter_as_inner_feedback(env_id: str, method: s
         n_intervened += info["filter/intervened"]
         if info["filter/intervened"]:
             assert info["filter/correction"] > 0
+        assert base.feedback is HOLD
     assert n_intervened > 0
     assert env.n_interventions == n_intervened and env.n_steps == 20
-    env.close()
-    assert base.feedback is HOLD  # close() uninstalls the law
 
 
 @pytest.mark.parametrize("eps", [0.0, 0.05])
@@ -188,14 +194,14 @@ def test_step_rate_env_receives_the_filtered_input(method: str) -> None:
     env = CBFSafetyFilter(raw, method=method, rate="step")
     assert raw.feedback is HOLD
     env.reset(options={"state": [0.5, 0.5]})
-    flt = CBFFilter(raw.system, method, 1.0, 0.1, 0.1)
+    flt = CBFFilter(raw.system, method, 1.0, 0.1, 0.1, u_max=5.0)
     n_intervened = 0
     for k in range(60):
         a = np.array([3.0 if k % 3 else -0.5])
         x0 = raw.x.copy()
         expected = flt(x0, a)
         _, _, _, _, info = env.step(a)
-        np.testing.assert_array_equal(raw.received[-1], expected.u)
+        np.testing.assert_array_equal(raw.received[-1], a)  # the nominal is filtered inside
         np.testing.assert_array_equal(info["filter/applied"], expected.u)
         np.testing.assert_array_equal(info["u"], expected.u)
         np.testing.assert_array_equal(info["filter/nominal"], a)

@@ -22,6 +22,7 @@ from sp_gym.integrate import (
 from sp_gym.safety.filters import (
     METHODS,
     CBFFilter,
+    FilterResult,
     FilterStatus,
     OSQPFilter,
     check_barrier,
@@ -81,25 +82,41 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     closed loop of Theorem 1; ``rate="step"`` filters once per step and holds the result
     (sample-and-hold, for comparison).
 
+    The filter acts on the base env's input, in env units (e.g. volts), whatever wrappers sit
+    between (e.g. ``RescaleAction``): the action reaches the base env through them and is
+    filtered there. It is installed only for the duration of this wrapper's own ``step``:
+    stepping the inner env directly applies no filter.
+
+    **Input bounds.** Every method respects the input bounds ``u_min <= u <= u_max`` (a real
+    motor driver saturates), by default the base env's action space (``u_max="action_space"``):
+    the applied input is the exact projection onto :math:`\\{a + b^\\top u \\ge 0\\} \\cap`
+    box (of the nominal for ``qp``, of the smooth filter's output for the smooth methods;
+    :func:`sp_gym.safety.filters.apply_filter_bounded`). Where no input in the box meets the
+    condition, the least-violating input in the box is applied, with status ``"infeasible"``
+    (counted in ``filter/fallbacks``). ``u_max=None`` filters without bounds (the paper's
+    experiments).
+
     ``info`` gains (never overwriting the env's keys): ``filter/nominal`` (the action),
-    ``filter/applied`` (the input applied at the end of the step for ``"stage"``, the held input
-    for ``"step"``), ``filter/intervened`` (any stage corrected the input),
-    ``filter/status`` (worst :class:`FilterStatus` name over the step: ``"fallback"`` >
-    ``"infeasible"`` > ``"intervened"`` > ``"solved"``), ``filter/correction`` (largest
-    :math:`\\|u - u_{des}\\|`), ``filter/evals`` and ``filter/fallbacks`` (infeasible + fallback
-    evaluations in this step). Totals are kept in ``n_interventions``, ``n_fallbacks``.
+    ``filter/applied`` (the input the base env applied, in its units: at the end of the step
+    for ``"stage"``, the held input for ``"step"``), ``filter/intervened`` (any stage corrected
+    the input), ``filter/status`` (worst :class:`FilterStatus` name over the step:
+    ``"fallback"`` > ``"infeasible"`` > ``"intervened"`` > ``"solved"``), ``filter/correction``
+    (largest :math:`\\|u - u_{des}\\|`), ``filter/evals`` and ``filter/fallbacks`` (infeasible +
+    fallback evaluations in this step). Totals are kept in ``n_interventions``, ``n_fallbacks``.
 
     Args:
         env: an sp_gym slow-fast env (``Toy-v0``, ``ArmMotor-v0``), possibly wrapped.
         method: ``"qp"``, ``"half_sontag"``, ``"softplus"`` (closed form, compiled) or
-            ``"osqp"`` (several constraints and/or input bounds; Python, slower).
+            ``"osqp"`` (several constraints; Python, slower).
         alpha: class-K gain (default: the system's: arm 10, toy 1).
         eta: robustness margin :math:`\\eta` (default 0.1).
         sigma: smoothing of the smooth filters.
         rate: ``"stage"`` or ``"step"``.
         barrier: custom barrier: a compiled kernel ``barrier(x, p, grad) -> h`` (stays compiled)
             or a Python callable ``x -> (h, grad)`` (uncompiled stage feedback).
-        u_max: input bound for ``method="osqp"``.
+        u_max: upper input bound: ``"action_space"`` (default: the base env's action space,
+            both bounds), ``None`` (unbounded), or a number / one number per input.
+        u_min: lower input bound with a numeric ``u_max`` (default ``-u_max``).
         components: for ``"osqp"``, one condition per barrier component (default) or only the
             aggregated barrier.
 
@@ -122,12 +139,13 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         sigma: float = 0.1,
         rate: str = "stage",
         barrier: Callable[..., Any] | None = None,
-        u_max: Any = None,
+        u_max: Any = "action_space",
         components: bool = True,
+        u_min: Any = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, method=method, alpha=alpha, eta=eta, sigma=sigma, rate=rate, barrier=barrier,
-            u_max=u_max, components=components)
+            u_max=u_max, components=components, u_min=u_min)
         gym.Wrapper.__init__(self, env)
         base = env.unwrapped
         if not isinstance(base, SlowFastEnv):
@@ -148,8 +166,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             system, "qp" if method == "osqp" else method, alpha, eta, sigma)
         self.method = method
         self.rate = rate
-        if u_max is not None and method != "osqp":
-            raise InvalidParameterError('u_max (input bounds) needs method="osqp"')
+        self.u_min, self.u_max = resolve_bounds(base, u_min, u_max)
         compiled_barrier = barrier is not None and is_compiled(barrier)
         if barrier is not None and not compiled_barrier:
             check_barrier(barrier, system, base.x)
@@ -160,55 +177,72 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if method == "osqp":
             if barrier is not None:
                 raise InvalidParameterError('a custom barrier is not supported with method="osqp"')
-            self._filter = OSQPFilter(system, self.alpha, self.eta, u_max=u_max,
-                                      components=components)
+            self._filter = OSQPFilter(system, self.alpha, self.eta, u_max=self.u_max,
+                                      components=components, u_min=self.u_min)
         else:
             py_barrier = None
             if barrier is not None and not compiled_barrier:
                 py_barrier = barrier
-            self._filter = CBFFilter(system, method, self.alpha, self.eta, self.sigma, py_barrier)
+            self._filter = CBFFilter(system, method, self.alpha, self.eta, self.sigma, py_barrier,
+                                     u_min=self.u_min, u_max=self.u_max)
         if rate == "stage":
             if method == "osqp" or (barrier is not None and not compiled_barrier):
                 self._feedback = python_filter_feedback(self._filter)
             else:
                 self._feedback = filter_feedback(
                     system, method, self.alpha, self.eta, self.sigma,
-                    barrier=barrier if compiled_barrier else None)
+                    barrier=barrier if compiled_barrier else None, u_min=self.u_min,
+                    u_max=self.u_max)
         else:
             self._feedback = HOLD
-        base.set_feedback(self._feedback)
+        self._held: FilterResult | None = None
         self.n_steps = 0
         self.n_interventions = 0
         self.n_fallbacks = 0
 
+    def _filter_held(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """The ``rate="step"`` action filter installed in the base env during :meth:`step`."""
+        self._held = self._filter(x, a)
+        return self._held.u
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        self._filter.reset()  # OSQP's warm start must not carry into the next episode
+        return self.env.reset(seed=seed, options=options)
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         base: SlowFastEnv = self.env.unwrapped  # type: ignore[assignment]
-        a = base._check_action(action)
-        if base.feedback is not self._feedback:  # e.g. after unpickling: reinstall
-            base.set_feedback(self._feedback)
+        prev_feedback, prev_filter = base.feedback, base.action_filter
+        base.set_feedback(self._feedback)
         if self.rate == "step":
-            res = self._filter(base._integrator.x, a)
-            obs, reward, terminated, truncated, info = self.env.step(res.u)
+            base.set_action_filter(self._filter_held)
+            self._held = None
+        try:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            st = base.feedback_stats.tolist()
+        finally:
+            base.set_action_filter(prev_filter)
+            base.set_feedback(prev_feedback)
+        if self.rate == "step":
+            res = self._held
+            if res is None:  # the base env did not step (an inner wrapper intercepted it)
+                raise RuntimeError("CBFSafetyFilter(rate='step'): the base env's step was not "
+                                   "reached through the wrapped env")
             status = res.status
-            applied = res.u
             correction = res.correction
             evals, fallbacks = 1, int(res.status >= FilterStatus.INFEASIBLE)
-            intervened = res.status != FilterStatus.SOLVED
         else:
-            obs, reward, terminated, truncated, info = self.env.step(a)
-            st = base._integrator.stats.tolist()
             evals = int(st[STAT_EVALS])
             fallbacks = int(st[STAT_INFEASIBLE] + st[STAT_FALLBACK])
             status = step_status(st)
-            intervened = status != FilterStatus.SOLVED
-            applied = info["u"]
             correction = float(st[STAT_MAX_CORRECTION])
+        intervened = status != FilterStatus.SOLVED
         for key in FILTER_INFO_KEYS:
             if key in info:
                 raise KeyError(f"CBFSafetyFilter: info already has key {key!r}; "
                                "is the env filtered twice?")
-        info["filter/nominal"] = a
-        info["filter/applied"] = np.array(applied, dtype=np.float64)
+        info["filter/nominal"] = np.array(base.last_action, dtype=np.float64)
+        info["filter/applied"] = np.array(info["u"], dtype=np.float64)
         info["filter/intervened"] = bool(intervened)
         info["filter/status"] = _STATUS_NAMES[status]
         info["filter/correction"] = correction
@@ -219,8 +253,20 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         self.n_fallbacks += fallbacks
         return obs, reward, terminated, truncated, info
 
-    def close(self) -> None:
-        base = self.env.unwrapped
-        if isinstance(base, SlowFastEnv):
-            base.set_feedback(None)
-        super().close()
+
+
+def resolve_bounds(base: SlowFastEnv, u_min: Any, u_max: Any) -> tuple[Any, Any]:
+    """``(u_min, u_max)`` for a filter wrapper: ``u_max="action_space"`` gives the bounds of
+    ``base``'s action space, anything else passes through (validated by the filter)."""
+    if isinstance(u_max, str):
+        if u_max != "action_space":
+            raise InvalidParameterError(
+                f'u_max must be "action_space", None or numbers, got {u_max!r}')
+        if u_min is not None:
+            raise InvalidParameterError(
+                f'u_min={u_min!r} needs a numeric u_max (u_max="action_space" sets both bounds)')
+        space = base.action_space
+        return (np.asarray(space.low, dtype=np.float64).copy(),  # type: ignore[attr-defined]
+                np.asarray(space.high, dtype=np.float64).copy())  # type: ignore[attr-defined]
+    return u_min, u_max
+

@@ -18,7 +18,7 @@ from sp_gym.integrate import (
     STAT_MAX_CORRECTION,
 )
 from sp_gym.safety.filters import METHODS, check_filter_args, filter_feedback
-from sp_gym.wrappers.safety_filter import worst_status
+from sp_gym.wrappers.safety_filter import resolve_bounds, worst_status
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
 
 
@@ -33,12 +33,14 @@ def _base(env: VectorEnv, owner: str) -> SlowFastVectorEnv:
 class VectorCBFSafetyFilter(VectorWrapper):
     """The stage-rate reduced-order CBF filter for every env of a native vector env.
 
-    Same filter and ``info`` keys as :class:`sp_gym.wrappers.CBFSafetyFilter` with
-    ``rate="stage"`` (arrays over envs; ``filter/status`` as the integer ``FilterStatus``).
+    Same filter, input bounds (default: the action space; ``u_max=None`` unbounded) and
+    ``info`` keys as :class:`sp_gym.wrappers.CBFSafetyFilter` with ``rate="stage"`` (arrays
+    over envs; ``filter/status`` as the integer ``FilterStatus``).
     """
 
     def __init__(self, env: VectorEnv, method: str = "qp", alpha: float | None = None,
-                 eta: float | None = None, sigma: float = 0.1) -> None:
+                 eta: float | None = None, sigma: float = 0.1, u_max: Any = "action_space",
+                 u_min: Any = None) -> None:
         super().__init__(env)
         base = _base(env, "VectorCBFSafetyFilter")
         if not getattr(base._proto, "supports_cbf_filter", True):
@@ -47,7 +49,9 @@ class VectorCBFSafetyFilter(VectorWrapper):
             raise InvalidParameterError(f"unknown filter method {method!r}; choose one of {METHODS}")
         _, self.alpha, self.eta, self.sigma = check_filter_args(base.system, method, alpha, eta, sigma)
         self.method = method
-        self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma)
+        self.u_min, self.u_max = resolve_bounds(base._proto, u_min, u_max)
+        self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma,
+                                         u_min=self.u_min, u_max=self.u_max)
         base.set_feedback(self._feedback)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
