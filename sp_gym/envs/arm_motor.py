@@ -14,7 +14,7 @@ from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import DEFAULT_ATOL, DEFAULT_RTOL
 from sp_gym.systems.arm import ArmParams, ArmSystem
-from sp_gym.systems.base import check_finite_positive, replace_params
+from sp_gym.systems.base import check_finite_positive, check_float_array, replace_params
 
 #: Redraws of an unsafe start before :meth:`ArmMotorEnv.reset` gives up.
 _MAX_START_DRAWS = 1000
@@ -161,9 +161,7 @@ class ArmMotorEnv(SlowFastEnv):
         super().__init__(system, eps=eps, dt=dt, substeps=substeps,
                          violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
                          atol=atol)
-        self.q_target = np.asarray(q_target, dtype=np.float64).reshape(-1)
-        if self.q_target.shape != (2,) or not np.all(np.isfinite(self.q_target)):
-            raise InvalidParameterError(f"q_target must be two finite angles (rad), got {q_target!r}")
+        self.q_target = check_float_array("q_target", q_target, (2,), "two finite angles (rad)")
         widths = [init_noise, init_noise] if np.ndim(init_noise) == 0 else list(np.ravel(init_noise))
         if len(widths) != 2:
             raise InvalidParameterError(f"init_noise must be a number or two numbers (rad), got {init_noise!r}")

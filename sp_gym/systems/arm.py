@@ -45,7 +45,12 @@ from sp_gym._fastmath import sincos
 from sp_gym._jit import njit, njit_alloc, njit_inline
 from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.barriers import hocbf_lift, soft_min_update
-from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
+from sp_gym.systems.base import (
+    SlowFastSystem,
+    SystemKernels,
+    check_finite_positive,
+    check_float_array,
+)
 from sp_gym.systems.common import always_smooth, no_projection
 
 DEG = math.pi / 180.0
@@ -96,12 +101,16 @@ class ArmParams:
             check_finite_positive(name, getattr(self, name))
         for name in ("g", "b"):
             check_finite_positive(name, getattr(self, name), allow_zero=True)
-        qmin, qmax = np.asarray(self.q_min, float), np.asarray(self.q_max, float)
-        if qmin.shape != (2,) or qmax.shape != (2,) or not np.all(qmin < qmax):
+        qmin = check_float_array("q_min", self.q_min, (2,), "two finite angles (rad)")
+        qmax = check_float_array("q_max", self.q_max, (2,), "two finite angles (rad)")
+        if not np.all(qmin < qmax):
             raise InvalidParameterError(
                 f"q_min and q_max must be pairs (rad) with q_min < q_max, got {self.q_min}, {self.q_max}"
             )
-        c = np.asarray(self.obstacle_centres, float)
+        try:
+            c = np.asarray(self.obstacle_centres, float)
+        except (TypeError, ValueError):
+            c = np.zeros(0)
         if c.ndim != 2 or c.shape[1] != 2 or not np.all(np.isfinite(c)):
             raise InvalidParameterError(
                 f"obstacle_centres must be a sequence of finite (x, y) pairs, got {self.obstacle_centres}"

@@ -84,8 +84,29 @@ class SystemKernels:
     reduced_affine_barrier: Callable[..., Any] | None = None
 
 
+def _reject_text(name: str, value: Any, what: str) -> None:
+    """Strings convert to floats (``float("1")``) but are never meant as numbers here."""
+    if isinstance(value, (str, bytes)):
+        raise InvalidParameterError(
+            f"{name} must be {what}, got the string {value!r}; pass a number, not text")
+
+
+def check_float_array(name: str, value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``; :class:`InvalidParameterError` naming
+    ``name`` and ``what`` it should be otherwise (wrong type, wrong shape or not finite)."""
+    _reject_text(name, value, what)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != shape or not np.all(np.isfinite(arr)):
+        raise InvalidParameterError(f"{name} must be {what}, got {value!r}")
+    return arr
+
+
 def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     """Return ``value`` as a float, raising :class:`InvalidParameterError` unless it is valid."""
+    _reject_text(name, value, "a real number")
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -98,6 +119,7 @@ def check_finite_positive(name: str, value: Any, *, allow_zero: bool = False) ->
 
 def check_eps(eps: Any) -> float:
     """Validate the timescale parameter: finite, ``>= 0`` (``0`` selects the reduced model)."""
+    _reject_text("eps", eps, "a real number >= 0 (0 selects the reduced model)")
     try:
         v = float(eps)
     except (TypeError, ValueError):
