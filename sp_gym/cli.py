@@ -10,13 +10,43 @@ from collections.abc import Sequence
 import numpy as np
 
 
+class UsageError(Exception):
+    """Bad command-line input: printed as one line (no traceback), exit status 2."""
+
+
+def check_env_id(env_id: str) -> str:
+    """``env_id`` if it is a registered sp_gym id, else a :class:`UsageError` naming the fix."""
+    from sp_gym import ENV_IDS
+
+    if env_id in ENV_IDS:
+        return env_id
+    close = [i for i in ENV_IDS if i.split("/")[-1].lower() == env_id.split("/")[-1].lower()]
+    hint = f"did you mean {close[0]!r}?" if close else f"choose one of {sorted(ENV_IDS)}"
+    raise UsageError(f"unknown env {env_id!r}; {hint}")
+
+
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
 def _rollout(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     import sp_gym  # noqa: F401
     from sp_gym.wrappers import CBFSafetyFilter, SafetyMonitor
 
-    env = gym.make(args.env, eps=args.eps)
+    env_id = check_env_id(args.env)
+    env = gym.make(env_id, eps=args.eps)
+    if args.filter != "none" and not getattr(env.unwrapped, "supports_cbf_filter", True):
+        raise UsageError(f"--filter {args.filter} does not apply to {env_id}: its fast system is "
+                         "itself the filter; use --filter none (or its optimizer='exact' mode)")
     if args.filter != "none":
         env = CBFSafetyFilter(env, method=args.filter)
     env = SafetyMonitor(env)
@@ -43,13 +73,16 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from sp_gym import __version__
+
     parser = argparse.ArgumentParser(prog="sp-gym", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"sp-gym {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     ro = sub.add_parser("rollout", help="run an env under random nominal actions and print a safety summary")
     ro.add_argument("--env", default="sp_gym/ArmMotor-v0")
     ro.add_argument("--eps", type=float, default=0.005)
     ro.add_argument("--filter", default="qp", choices=["none", "qp", "half_sontag", "softplus", "osqp"])
-    ro.add_argument("--steps", type=int, default=1000)
+    ro.add_argument("--steps", type=_positive_int, default=1000)
     ro.add_argument("--seed", type=int, default=0)
     ro.set_defaults(func=_rollout)
     rp = sub.add_parser("reproduce", help="run the paper's experiments: figures, CSVs, summary.json")
@@ -61,8 +94,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    return int(args.func(args))
+    """Run the command; bad input (an :class:`UsageError` or any of sp_gym's own errors on a
+    value given here) prints ``sp-gym: error: ...`` on one line and returns 2, like argparse."""
+    from sp_gym.errors import SPGymError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (UsageError, SPGymError) as err:
+        print(f"sp-gym: error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -6,7 +6,10 @@ import csv
 import dataclasses
 import json
 import math
+import os
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -89,13 +92,41 @@ def _write_csv(res: SweepResult, path: Path) -> None:
 
 def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = True,
         log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the experiments; write ``out/summary.json``, one CSV per sweep and the figures."""
+    """Run the experiments; write ``out/summary.json``, one CSV per sweep and the figures.
+
+    Everything is written into a temporary directory beside ``out`` first and moved into
+    ``out`` (file by file, ``summary.json`` last) only once every experiment has finished: an
+    interrupted or failed run leaves ``out`` exactly as it was, never new CSVs beside an old
+    ``summary.json``.
+    """
     names = EXPERIMENTS if which == "all" else (which,)
     for n in names:
         if n not in EXPERIMENTS:
             raise ValueError(f"unknown experiment {n!r}; choose from {EXPERIMENTS + ('all',)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix=f".{out.resolve().name}.partial-", dir=out.parent))
+    try:
+        summary = _run_into(names, which, out, work, figures, log)
+        _move_into(work, out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    log(format_table(summary))
+    log(f"wrote {out}/summary.json, CSVs and figures in {time.perf_counter() - t0:.1f} s")
+    return summary
+
+
+def _move_into(work: Path, out: Path) -> None:
+    """Move every file of ``work`` into ``out`` (atomic per file), ``summary.json`` last."""
+    files = sorted(work.iterdir(), key=lambda f: f.name == "summary.json")
+    for f in files:
+        os.replace(f, out / f.name)
+
+
+def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures: bool,
+              log: Callable[[str], None]) -> dict[str, Any]:
+    """The experiments of :func:`run`, written into ``work``; returns the summary."""
     counts = {"toy": 2 * (len(ex.TOY_EPS) + 12), "arm": 3 * (len(ex.ARM_EPS) + 12) + 2,
               "optimizer": len(ex.OPTIMIZER_EPS) + 12}
     warm = None
@@ -126,7 +157,7 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
                 "params": {k: v for k, v in toy[0].params.items() if k != "start"},
             }
             for i, r in enumerate(toy):
-                _write_csv(r, out / f"toy_start{i}.csv")
+                _write_csv(r, work / f"toy_start{i}.csv")
         if warm is not None:
             warm.join()
         if "arm" in names:
@@ -134,36 +165,34 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
             results["arm"] = arm
             summary["arm"] = _sweep_summary(arm)
             summary["arm"]["comparison"] = {}
-            _write_csv(arm, out / "arm_half_sontag.csv")
+            _write_csv(arm, work / "arm_half_sontag.csv")
             for m in ("qp", "softplus"):
                 r = ex.arm_experiment(method=m, certify=False, progress=bar)
                 s = _sweep_summary(r)
                 summary["arm"]["comparison"][m] = {k: s[k] for k in (
                     "eps", "min_margin", "safe", "critical_eps", "min_margin_constraint",
                     "final_distance_to_target")}
-                _write_csv(r, out / f"arm_{m}.csv")
+                _write_csv(r, work / f"arm_{m}.csv")
         if "optimizer" in names:
             opt = ex.optimizer_experiment(progress=bar)
             results["optimizer"] = opt
             summary["optimizer"] = _sweep_summary(opt)
-            _write_csv(opt, out / "optimizer.csv")
+            _write_csv(opt, work / "optimizer.csv")
     finally:
         bar.close()
     summary["_meta"] = {"command": f"sp-gym reproduce {which} --out {out}",
                         "seconds": round(time.perf_counter() - t0, 2), "deterministic": True}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_finite) + "\n")
+    (work / "summary.json").write_text(json.dumps(summary, indent=2, default=_finite) + "\n")
     if figures:
         from sp_gym import plotting
 
         if "toy" in results:
-            plotting.toy_phase_plane(results["toy"], out / "toy_phase_plane.png")
+            plotting.toy_phase_plane(results["toy"], work / "toy_phase_plane.png")
         if "arm" in results:
-            plotting.arm_figures(results["arm"], out / "arm.png")
+            plotting.arm_figures(results["arm"], work / "arm.png")
         if "optimizer" in results:
-            plotting.optimizer_figure(results["optimizer"], out / "optimizer.png")
-        plotting.violation_summary(results, out / "margins_vs_eps.png")
-    log(format_table(summary))
-    log(f"wrote {out}/summary.json, CSVs and figures in {time.perf_counter() - t0:.1f} s")
+            plotting.optimizer_figure(results["optimizer"], work / "optimizer.png")
+        plotting.violation_summary(results, work / "margins_vs_eps.png")
     return summary
 
 
