@@ -537,7 +537,7 @@ def test_wilson_interval_edge_cases() -> None:
 def test_train_unknown_env_names_it(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with pytest.raises(InvalidParameterError, match="sp_gym/Nope-v0"):
-        train_script.main(["--env", "sp_gym/Nope-v0", "--out", str(out), *FAST])
+        train_script.run(["--env", "sp_gym/Nope-v0", "--out", str(out), *FAST])
     assert not out.exists()  # rejected before anything is written
 
 
@@ -567,7 +567,7 @@ def test_train_unknown_algo_is_argparse_error(tmp_path: Path,
 def test_train_bad_eps_dist_format(tmp_path: Path, spec: str) -> None:
     out = tmp_path / "run"
     with pytest.raises(InvalidParameterError, match="eps distribution"):
-        train_script.main(["--env", TOY, "--eps-dist", spec, "--out", str(out), *FAST])
+        train_script.run(["--env", TOY, "--eps-dist", spec, "--out", str(out), *FAST])
     assert not out.exists()
 
 
@@ -575,21 +575,21 @@ def test_train_bad_eps_dist_format(tmp_path: Path, spec: str) -> None:
                                   "uniform:0.1:0.1", "loguniform:1e-3:inf"])
 def test_train_bad_eps_dist_bounds(tmp_path: Path, spec: str) -> None:
     with pytest.raises(InvalidParameterError, match="low"):
-        train_script.main(["--env", TOY, "--eps-dist", spec, "--out", str(tmp_path / "r"),
-                           "--hyperparams", str(write_hp(tmp_path / "hp.yaml", "ppo")), *FAST])
+        train_script.run(["--env", TOY, "--eps-dist", spec, "--out", str(tmp_path / "r"),
+                          "--hyperparams", str(write_hp(tmp_path / "hp.yaml", "ppo")), *FAST])
 
 
 def test_train_bad_eps_dist_bounds_rejected_before_writing(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with pytest.raises(InvalidParameterError):
-        train_script.main(["--env", TOY, "--eps-dist", "loguniform:0:3e-2", "--out", str(out),
-                           *FAST])
+        train_script.run(["--env", TOY, "--eps-dist", "loguniform:0:3e-2", "--out", str(out),
+                          *FAST])
     assert not out.exists()
 
 
 def test_train_bad_timesteps(tmp_path: Path) -> None:
-    with pytest.raises(SystemExit, match="--timesteps must be >= 1"):
-        train_script.main(["--env", TOY, "--timesteps", "0", "--out", str(tmp_path / "r")])
+    with pytest.raises(InvalidParameterError, match="--timesteps must be >= 1"):
+        train_script.run(["--env", TOY, "--timesteps", "0", "--out", str(tmp_path / "r")])
 
 
 def test_config_records_the_argv_it_ran(toy_runs: dict[str, Any]) -> None:
@@ -617,12 +617,12 @@ def test_parse_eps_grid_accepts() -> None:
 def test_evaluate_bad_eps_grid(spec: str) -> None:
     # the grid is checked before the model is looked for
     with pytest.raises(InvalidParameterError, match="eps grid"):
-        evaluate_script.main(["--model", "/nonexistent", "--eps-grid", spec, "--no-plot"])
+        evaluate_script.evaluate(["--model", "/nonexistent", "--eps-grid", spec, "--no-plot"])
 
 
 def test_evaluate_missing_model(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="not a finished run"):
-        evaluate_script.main(["--model", "/nonexistent", "--eps-grid", "0.01", "--no-plot"])
+        evaluate_script.evaluate(["--model", "/nonexistent", "--eps-grid", "0.01", "--no-plot"])
     (tmp_path / "config.json").write_text("{}")  # config alone is not a finished run
     with pytest.raises(FileNotFoundError, match="model.zip"):
         evaluate_script.load_run(tmp_path)
@@ -630,17 +630,18 @@ def test_evaluate_missing_model(tmp_path: Path) -> None:
         [sys.executable, str(ROOT / "train" / "evaluate.py"), "--model", "/nonexistent",
          "--eps-grid", "0.01", "--no-plot"],
         capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode != 0
-    assert "FileNotFoundError" in proc.stderr and "/nonexistent" in proc.stderr
+    # one line on stderr, argparse's exit status, no traceback
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("evaluate.py: error: /nonexistent is not a finished run")
 
 
 def test_evaluate_bad_episodes_and_filters(toy_runs: dict[str, Any]) -> None:
     run = str(toy_runs["sac"]["out"])
     with pytest.raises(InvalidParameterError, match="--episodes"):
-        evaluate_script.main(["--model", run, "--episodes", "0", "--no-plot"])
+        evaluate_script.evaluate(["--model", run, "--episodes", "0", "--no-plot"])
     with pytest.raises(InvalidParameterError, match="bogus"):
-        evaluate_script.main(["--model", run, "--filters", "qp,bogus", "--eps-grid", "0.01",
-                              "--episodes", "1", "--no-plot"])
+        evaluate_script.evaluate(["--model", run, "--filters", "qp,bogus", "--eps-grid",
+                                  "0.01", "--episodes", "1", "--no-plot"])
     with pytest.raises(SystemExit) as exc:
         evaluate_script.main([])  # --model is required
     assert exc.value.code == 2
@@ -912,7 +913,7 @@ def test_linear_schedule_strings() -> None:
     lr = train_script.parse_schedule("learning_rate", "lin_3.0e-4")
     assert lr(1.0) == pytest.approx(3e-4) and lr(0.25) == pytest.approx(7.5e-5) and lr(0.0) == 0.0
     for bad in ("exp_3e-4", "lin_fast"):
-        with pytest.raises(SystemExit, match="lin_<value>"):
+        with pytest.raises(InvalidParameterError, match="lin_<value>"):
             train_script.parse_schedule("learning_rate", bad)
 
 
@@ -951,16 +952,17 @@ def test_periodic_evaluation_keeps_the_best_model(tmp_path: Path) -> None:
     assert best_model.predict(obs, deterministic=True)[0].shape == final_model.predict(obs)[0].shape
     with pytest.raises(InvalidParameterError, match="which"):
         evaluate_script.load_run(out, "latest")
-    # a fresh run into the same directory that never evaluates drops the stale best model
-    rc, _ = train_inprocess([a if a != "100" else "1000" for a in argv])
+    # a fresh run into the same directory (--overwrite) that never evaluates drops the stale
+    # best model
+    rc, _ = train_inprocess([*(a if a != "100" else "1000" for a in argv), "--overwrite"])
     assert rc == 0 and not (out / "best_model.zip").exists() and not (out / "best.json").exists()
     assert evaluate_script.run_files(out, "best")[0] == out / "model.zip"
 
 
 def test_eval_arguments_are_validated(tmp_path: Path) -> None:
     for bad in (["--eval-freq", "-1"], ["--eval-episodes", "0"]):
-        with pytest.raises(SystemExit, match="eval"):
-            train_script.main(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])
+        with pytest.raises(InvalidParameterError, match="eval"):
+            train_script.run(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])
 
 
 def test_resume_keeps_the_evaluation_history(tmp_path: Path) -> None:

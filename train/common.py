@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import difflib
 import json
+import math
 import os
+import sys
 import tempfile
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -12,13 +16,74 @@ import numpy as np
 import yaml
 
 import sp_gym
-from sp_gym.errors import InvalidParameterError
+from sp_gym.errors import InvalidParameterError, SPGymError
 
 ALGOS = ("ppo", "sac", "td3")
 HYPERPARAMS = Path(__file__).with_name("hyperparams")
 #: yaml keys read by the scripts; everything else goes to the SB3 algorithm's constructor.
 NON_ALGO_KEYS = ("n_envs", "normalize", "policy", "action_noise_std", "env_kwargs",
                  "train_env_kwargs", "intervention_penalty", "violation_penalty")
+
+
+class MissingRunFileError(SPGymError, FileNotFoundError):
+    """A file a run directory should hold is missing (``config.json``, a model, its
+    normalisation statistics). Both an :class:`sp_gym.errors.SPGymError` (the scripts report it
+    as a one-line error) and a ``FileNotFoundError``."""
+
+
+def run_cli(prog: str, run: Callable[[Sequence[str] | None], int],
+            argv: Sequence[str] | None = None) -> int:
+    """Run a script's ``run(argv)``; bad user input (any :class:`sp_gym.errors.SPGymError`)
+    becomes one line ``<prog>: error: <message>`` on stderr and exit status 2 (argparse's
+    convention), without a traceback. argparse's own errors exit 2 by themselves."""
+    try:
+        return run(argv)
+    except SPGymError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def check_env_id(env_id: str) -> None:
+    """Raise :class:`InvalidParameterError` naming ``env_id`` and the likely intended id (e.g.
+    ``ArmMotor-v0`` -> ``sp_gym/ArmMotor-v0``) when it is not a registered sp_gym env."""
+    if env_id in sp_gym.ENV_IDS:
+        return
+    ids = sorted(sp_gym.ENV_IDS)
+    prefixed = f"sp_gym/{env_id.split('/')[-1]}"
+    if prefixed in sp_gym.ENV_IDS:
+        hint = f"did you mean --env {prefixed}?"
+    else:
+        close = difflib.get_close_matches(env_id, ids, n=1, cutoff=0.6)
+        hint = f"did you mean --env {close[0]}?" if close else "use one of them with --env"
+    raise InvalidParameterError(f"unknown env {env_id!r}; registered: {ids}; {hint}")
+
+
+def supports_filter(env_id: str) -> bool:
+    """Whether ``env_id``'s env class accepts :class:`sp_gym.wrappers.CBFSafetyFilter`
+    (``sp_gym/PlantOptimizer-v0`` does not: its fast system is the filter)."""
+    import importlib
+
+    import gymnasium as gym
+
+    module, _, name = str(gym.spec(env_id).entry_point).partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    return bool(getattr(cls, "supports_cbf_filter", True))
+
+
+def check_filter(env_id: str, filter: str, flag: str = "--filter") -> None:
+    """Raise :class:`InvalidParameterError` when ``filter`` is a CBF filter and ``env_id`` does
+    not support the filter wrapper."""
+    if filter != "none" and not supports_filter(env_id):
+        raise InvalidParameterError(
+            f"{flag} {filter}: {env_id} does not support the CBF filter wrapper (its fast system "
+            "is the filter); use --filter none (and env_kwargs optimizer: exact for the CBF-QP "
+            "baseline)")
+
+
+def check_eps(eps: float) -> None:
+    """``--eps`` must be finite and >= 0."""
+    if not math.isfinite(eps) or eps < 0:
+        raise InvalidParameterError(f"--eps must be a finite number >= 0, got {eps}")
 
 
 def env_kwargs(hp: dict[str, Any], key: str = "env_kwargs") -> dict[str, Any]:
@@ -34,11 +99,16 @@ def load_hyperparams(algo: str, env_id: str, path: str | None = None) -> dict[st
     """The per-env block of ``hyperparams/<algo>.yaml`` (or of ``path``)."""
     if algo not in ALGOS:
         raise InvalidParameterError(f"unknown algo {algo!r}; choose one of {ALGOS}")
-    if env_id not in sp_gym.ENV_IDS:
-        raise InvalidParameterError(f"unknown env {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
+    check_env_id(env_id)
     file = Path(path) if path else HYPERPARAMS / f"{algo}.yaml"
-    data = yaml.safe_load(file.read_text())
-    if env_id not in data:
+    if not file.is_file():
+        raise InvalidParameterError(f"--hyperparams {file}: no such file")
+    try:
+        data = yaml.safe_load(file.read_text())
+    except yaml.YAMLError as exc:
+        raise InvalidParameterError(f"--hyperparams {file} is not valid yaml: "
+                                    f"{' '.join(str(exc).split())}") from None
+    if not isinstance(data, dict) or not isinstance(data.get(env_id), dict):
         raise InvalidParameterError(f"{file} has no hyperparameters for {env_id!r}")
     return dict(data[env_id])
 
@@ -53,16 +123,22 @@ def atomic_write(path: Path, text: str) -> None:
 
 
 def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON, atomically."""
     atomic_write(path, json.dumps(data, indent=2, default=float) + "\n")
 
 
 def set_torch_threads(n: int) -> None:
+    """``torch.set_num_threads(n)``; ``n`` must be >= 1."""
     import torch
+
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise InvalidParameterError(f"--threads must be an integer >= 1, got {n!r}")
 
     torch.set_num_threads(int(n))
 
 
 def seed_everything(seed: int) -> None:
+    """Seed Python's, NumPy's and torch's global generators."""
     import random
 
     import torch

@@ -4,7 +4,10 @@
 
 Writes ``eval.csv`` (atomically) and ``violation_rate.png`` into the run directory (or ``--out``)
 and prints the table. The env, wrappers and observation normalisation are rebuilt from the run's
-``config.json``; episode ``k`` of every ``eps`` uses seed ``--seed + k``.
+``config.json``; episode ``k`` of every ``eps`` uses seed ``--seed + k``. A run trained with
+``normalize: true`` must have the model's statistics (``best_vecnormalize.pkl`` /
+``vecnormalize.pkl``): without them it is an error, not an evaluation on raw observations. Bad
+input prints one line ``evaluate.py: error: ...`` (exit 2).
 """
 
 from __future__ import annotations
@@ -17,7 +20,14 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import atomic_write, env_kwargs, set_torch_threads  # noqa: E402
+from common import (  # noqa: E402
+    MissingRunFileError,
+    atomic_write,
+    check_filter,
+    env_kwargs,
+    run_cli,
+    set_torch_threads,
+)
 
 from sp_gym.errors import InvalidParameterError  # noqa: E402
 from sp_gym.evaluation import FILTERS, make_env, parse_eps_grid, violation_rates  # noqa: E402
@@ -61,14 +71,20 @@ def load_run(run: Path, which: str = "final"):
     model_path, stats = run_files(run, which)
     cfg_path = run / "config.json"
     if not cfg_path.exists() or not model_path.exists():
-        raise FileNotFoundError(f"{run} is not a finished run: need config.json and model.zip")
+        raise MissingRunFileError(f"{run} is not a finished run: need config.json and model.zip")
     config = json.loads(cfg_path.read_text())
+    if config["hyperparams"].get("normalize") and not stats.exists():
+        other = "--which final" if which == "best" and model_path.name.startswith("best_") else None
+        raise MissingRunFileError(
+            f"{stats} is missing: run {run} was trained with normalize: true (config.json) and "
+            f"{model_path.name} needs its observation statistics; restore the file"
+            + (f" or evaluate the final model ({other})" if other else ""))
     import stable_baselines3 as sb3
 
     algo = config["args"]["algo"]
     model = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo].load(str(model_path), device="cpu")
     transform = None
-    if config["hyperparams"].get("normalize") and stats.exists():
+    if config["hyperparams"].get("normalize"):
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
         args = config["args"]
@@ -113,19 +129,31 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line: bad input prints one line ``evaluate.py: error: ...`` and returns 2."""
+    return run_cli("evaluate.py", evaluate, argv)
+
+
+def evaluate(argv: list[str] | None = None) -> int:
+    """Evaluate (see the module docstring); raises :class:`sp_gym.errors.SPGymError` on bad
+    input."""
     args = build_parser().parse_args(argv)
     grid = parse_eps_grid(args.eps_grid)
     if args.episodes < 1:
         raise InvalidParameterError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise InvalidParameterError(f"--seed must be >= 0, got {args.seed}")
+    filters = args.filters.split(",") if args.filters else None
+    for f in filters or ():
+        if f not in FILTERS:
+            raise InvalidParameterError(f"unknown filter {f!r}; choose from {FILTERS}")
     run = Path(args.model)
     set_torch_threads(1)
     model, config, transform = load_run(run, args.which)
-    print(f"evaluating {run_files(run, args.which)[0]}")
     targs = config["args"]
-    filters = args.filters.split(",") if args.filters else list(dict.fromkeys([targs["filter"], "none"]))
+    filters = filters or list(dict.fromkeys([targs["filter"], "none"]))
     for f in filters:
-        if f not in FILTERS:
-            raise InvalidParameterError(f"unknown filter {f!r}; choose from {FILTERS}")
+        check_filter(targs["env"], f, "--filters")
+    print(f"evaluating {run_files(run, args.which)[0]}")
     rows = []
     for f in filters:
         for r in violation_rates(model, targs["env"], grid, args.episodes, args.seed, filter=f,

@@ -5,8 +5,15 @@
 
 Writes into ``--out``: ``model.zip``, ``config.json`` (the exact arguments and hyperparameters),
 ``vecnormalize.pkl`` (observation/reward normalisation, when used), ``checkpoints/`` (every
-``--checkpoint-freq`` steps, model + normalisation + replay buffer for off-policy algorithms),
-``progress.csv`` and TensorBoard logs. ``--resume`` continues from the newest checkpoint.
+``--checkpoint-freq`` steps, model + normalisation + replay buffer for off-policy algorithms;
+0: no checkpoints), ``progress.csv`` and TensorBoard logs. A non-empty ``--out`` is refused
+unless ``--overwrite`` (delete that run's files first) or ``--resume`` (continue from the newest
+checkpoint; refused where ``--env``, ``--algo``, ``--filter``, ``--eps``, ``--eps-dist``,
+``--seed`` or the hyperparameters differ from the run's ``config.json``). On ``--resume`` the
+earlier ``progress.csv`` is moved aside whole as ``progress.csv.1`` (``.2``, ... on later
+resumes; its rows after the checkpoint's step are those of the interrupted, redone stretch) and
+``progress.csv`` starts again at the checkpoint. Every argument is checked before anything in
+``--out`` is written or deleted; bad input prints one line ``train.py: error: ...`` (exit 2).
 Every ``--eval-freq`` steps the deterministic policy is evaluated on ``--eval-episodes``
 episodes of a separate env (SB3's ``EvalCallback``; the shaped training reward, penalties
 included); the best one is kept as ``best_model.zip`` + ``best_vecnormalize.pkl`` (``best.json``
@@ -26,6 +33,8 @@ the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), `
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -37,13 +46,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import (  # noqa: E402
     ALGOS,
     NON_ALGO_KEYS,
+    check_eps,
+    check_filter,
     env_kwargs,
     load_hyperparams,
+    run_cli,
     seed_everything,
     set_torch_threads,
     write_json,
 )
 
+from sp_gym.errors import InvalidParameterError  # noqa: E402
 from sp_gym.evaluation import FILTERS, make_env  # noqa: E402
 from sp_gym.wrappers import MONITOR_INFO_KEYS, SafetyPenalty, parse_eps_dist  # noqa: E402
 
@@ -60,13 +73,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--hyperparams", default=None, help="yaml file (default train/hyperparams/ALGO.yaml)")
-    p.add_argument("--checkpoint-freq", type=int, default=50_000, help="env steps between checkpoints")
+    p.add_argument("--checkpoint-freq", type=int, default=50_000,
+                   help="env steps between checkpoints (0: none)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: faster on 2 cores)")
     p.add_argument("--eval-freq", type=int, default=100_000,
                    help="env steps between evaluations of the deterministic policy (0: none); "
                         "the best one is kept as best_model.zip")
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
-    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest checkpoint in --out (same --env, --algo, "
+                        "--filter, --eps, --eps-dist, --seed and hyperparameters as config.json)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (its models, checkpoints and logs are "
+                        "deleted); without it (or --resume) a non-empty --out is refused")
     p.add_argument("--no-progress-bar", action="store_true")
     return p
 
@@ -123,11 +142,12 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
 def parse_schedule(key: str, spec: str) -> Any:
     """rl-baselines3-zoo's ``lin_<v>``: a value decaying linearly from ``v`` to 0 over training."""
     if not spec.startswith("lin_"):
-        raise SystemExit(f"{key}: expected a number or 'lin_<value>', got {spec!r}")
+        raise InvalidParameterError(f"{key}: expected a number or 'lin_<value>', got {spec!r}")
     try:
         v0 = float(spec[4:])
     except ValueError:
-        raise SystemExit(f"{key}: expected a number or 'lin_<value>', got {spec!r}") from None
+        raise InvalidParameterError(
+            f"{key}: expected a number or 'lin_<value>', got {spec!r}") from None
 
     def schedule(progress_remaining: float) -> float:
         return progress_remaining * v0
@@ -153,8 +173,6 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
                                log_path=str(out), deterministic=True, verbose=0, resume=args.resume)
     best = out / "best.json"
     if args.resume and best.exists():
-        import json
-
         cb.best_mean_reward = float(json.loads(best.read_text())["mean_reward"])
     return cb
 
@@ -165,16 +183,134 @@ def newest_checkpoint(out: Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+#: What train.py (and evaluate.py, by default) writes into a run directory: ``--overwrite``
+#: deletes these, and nothing else.
+RUN_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "best_model.zip",
+             "best_vecnormalize.pkl", "best.json", "evaluations.npz", "evaluations.partial.npz",
+             "progress.csv", "eval.csv", "violation_rate.png")
+RUN_DIRS = ("checkpoints", "monitor", "tb")
+#: ``args`` keys that must match the run's ``config.json`` on ``--resume`` (its provenance).
+RESUME_KEYS = ("env", "algo", "filter", "eps", "eps_dist", "seed")
+
+
+def validate(args: argparse.Namespace) -> dict[str, Any]:
+    """Check every argument (and the hyperparameters, by building one env and the schedules)
+    before anything is written; return the hyperparameters."""
+    check_eps(args.eps)
     if args.eps_dist:
-        parse_eps_dist(args.eps_dist)  # validate early
+        parse_eps_dist(args.eps_dist)
     if args.timesteps < 1:
-        raise SystemExit(f"--timesteps must be >= 1, got {args.timesteps}")
+        raise InvalidParameterError(f"--timesteps must be >= 1, got {args.timesteps}")
     if args.eval_freq < 0 or args.eval_episodes < 1:
-        raise SystemExit(f"need --eval-freq >= 0 and --eval-episodes >= 1, got {args.eval_freq}, "
-                         f"{args.eval_episodes}")
+        raise InvalidParameterError(f"need --eval-freq >= 0 and --eval-episodes >= 1, got "
+                                    f"{args.eval_freq}, {args.eval_episodes}")
+    if args.checkpoint_freq < 0:
+        raise InvalidParameterError(
+            f"--checkpoint-freq must be >= 0 (0: no checkpoints), got {args.checkpoint_freq}")
+    if args.threads < 1:
+        raise InvalidParameterError(f"--threads must be >= 1, got {args.threads}")
+    if args.seed < 0:
+        raise InvalidParameterError(f"--seed must be >= 0, got {args.seed}")
+    if args.resume and args.overwrite:
+        raise InvalidParameterError("--resume and --overwrite exclude each other: continue the "
+                                    "run in --out or replace it")
     hp = load_hyperparams(args.algo, args.env, args.hyperparams)
+    check_filter(args.env, args.filter)
+    for key in ("learning_rate", "clip_range"):
+        if isinstance(hp.get(key), str):
+            parse_schedule(key, hp[key])
+    if isinstance(hp.get("policy_kwargs"), str):
+        try:
+            eval(hp["policy_kwargs"], {"dict": dict})  # noqa: S307
+        except Exception as exc:  # noqa: BLE001 (any error of the expression is the yaml's)
+            raise InvalidParameterError(
+                f"policy_kwargs: cannot evaluate {hp['policy_kwargs']!r}: {exc}") from None
+    # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup)
+    for kwargs in ({**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}, env_kwargs(hp)):
+        make_env(args.env, None if args.eps_dist else args.eps, args.filter, rescale=True,
+                 eps_dist=args.eps_dist, **kwargs).close()
+    return hp
+
+
+def check_resume_provenance(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> None:
+    """On ``--resume``: the arguments that define the run must be those in its ``config.json``."""
+    cfg = out / "config.json"
+    if not cfg.is_file():
+        return
+    config = json.loads(cfg.read_text())
+    old_args = config.get("args", {})
+    diffs = [f"--{key.replace('_', '-')} {getattr(args, key)} (run: {old_args[key]})"
+             for key in RESUME_KEYS if key in old_args and old_args[key] != getattr(args, key)]
+    old_hp = config.get("hyperparams")
+    new_hp = json.loads(json.dumps(hp, default=float))
+    if old_hp is not None and old_hp != new_hp:
+        keys = sorted(k for k in {*old_hp, *new_hp} if old_hp.get(k) != new_hp.get(k))
+        diffs.append(f"other hyperparameters ({', '.join(keys)})")
+    if diffs:
+        raise InvalidParameterError(
+            f"--resume: the run in {out} was started with other arguments ({cfg.name}): "
+            f"{'; '.join(diffs)}; resume with the run's own arguments, or start a new run "
+            "(another --out, or --overwrite)")
+
+
+def next_free(path: Path) -> Path:
+    """``path.1``, ``path.2``, ...: the first that does not exist."""
+    n = 1
+    while path.with_name(f"{path.name}.{n}").exists():
+        n += 1
+    return path.with_name(f"{path.name}.{n}")
+
+
+def prepare_run_dir(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> Path | None:
+    """Refuse a non-empty ``out`` (unless ``--overwrite`` or ``--resume``), check ``--resume``'s
+    provenance, and only then clear (``--overwrite``) or set aside (``--resume``: the old
+    ``progress.csv`` becomes ``progress.csv.N``) what is there. Returns the checkpoint to resume
+    from, if any."""
+    if out.exists() and not out.is_dir():
+        raise InvalidParameterError(f"--out {out} exists and is not a directory")
+    occupied = out.is_dir() and any(out.iterdir())
+    ckpt = None
+    if args.resume:
+        check_resume_provenance(args, hp, out)
+        ckpt = newest_checkpoint(out)
+        if ckpt is None and occupied:
+            raise InvalidParameterError(
+                f"--resume: no checkpoint in {out / 'checkpoints'} to continue from; use "
+                "--overwrite to start the run in it again")
+    elif occupied and not args.overwrite:
+        raise InvalidParameterError(
+            f"--out {out} is not empty (it holds an earlier run); pass --overwrite to replace it "
+            "or --resume to continue it")
+    # everything is checked: from here on files change
+    if args.overwrite and occupied:
+        import shutil
+
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
+        for old in out.glob("progress.csv.*"):
+            old.unlink()
+        for name in RUN_DIRS:
+            shutil.rmtree(out / name, ignore_errors=True)
+    if ckpt is not None and (out / "progress.csv").exists():
+        # SB3's csv logger truncates progress.csv: keep the earlier rows (up to the interruption)
+        kept = next_free(out / "progress.csv")
+        os.replace(out / "progress.csv", kept)
+        print(f"--resume: earlier progress rows kept in {kept}")
+    if args.resume and ckpt is None:
+        print(f"--resume: no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
+    return ckpt
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: bad input prints one line ``train.py: error: ...`` and returns 2."""
+    return run_cli("train.py", run, argv)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Train (see the module docstring); raises :class:`sp_gym.errors.SPGymError` on bad input,
+    before anything in ``--out`` is written or deleted."""
+    args = build_parser().parse_args(argv)
+    hp = validate(args)
     set_torch_threads(args.threads)
     seed_everything(args.seed)
     from sp_gym_callbacks import SafetyStatsCallback
@@ -183,17 +319,11 @@ def main(argv: list[str] | None = None) -> int:
     from stable_baselines3.common.vec_env import VecNormalize
 
     out = Path(args.out)
+    ckpt = prepare_run_dir(args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     config = {"args": vars(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:]}
-    if not args.resume:
-        # a fresh run must not leave an older run's best model for evaluate.py to pick up
-        for name in ("best_model.zip", "best_vecnormalize.pkl", "best.json", "evaluations.npz"):
-            (out / name).unlink(missing_ok=True)
     venv = make_vec_env(args, hp, out)
-    ckpt = newest_checkpoint(out) if args.resume else None
-    if args.resume and ckpt is None:
-        print(f"--resume: no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
     if hp.get("normalize"):
         stats = None if ckpt is None else ckpt.with_name(ckpt.stem.replace("model_", "model_vecnormalize_", 1) + ".pkl")
         if stats is not None and stats.exists():
@@ -215,12 +345,13 @@ def main(argv: list[str] | None = None) -> int:
     model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
     write_json(out / "config.json", config)
     n_envs = int(hp.get("n_envs", 1))
-    callbacks = [
-        CheckpointCallback(max(args.checkpoint_freq // n_envs, 1), str(out / "checkpoints"),
-                           name_prefix="model", save_replay_buffer=args.algo != "ppo",
-                           save_vecnormalize=bool(hp.get("normalize"))),
-        SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)),
-    ]
+    callbacks: list[Any] = []
+    if args.checkpoint_freq > 0:  # 0: no checkpoints
+        callbacks.append(
+            CheckpointCallback(max(args.checkpoint_freq // n_envs, 1), str(out / "checkpoints"),
+                               name_prefix="model", save_replay_buffer=args.algo != "ppo",
+                               save_vecnormalize=bool(hp.get("normalize"))))
+    callbacks.append(SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)))
     if args.eval_freq > 0:
         callbacks.append(eval_callback(args, hp, out, venv))
     callbacks = CallbackList(callbacks)
