@@ -317,3 +317,19 @@ def test_evaluate_script_bad_input_one_line(tmp_path: Path) -> None:
             capture_output=True, text=True, cwd=ROOT, timeout=120)
         assert proc.returncode == 2, proc.stderr
         assert expected in one_line_error(proc.stderr, "evaluate.py")
+
+
+def test_corrupt_config_is_a_one_line_error(run_copy: dict[str, Any],
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = run_copy["out"]
+    (out / "config.json").write_text('{"args": ')  # e.g. a truncated copy
+    before = snapshot(out)
+    rc, _, err = train([*base_argv(out, run_copy["hp"]), "--timesteps", "400", "--resume"],
+                       capsys)
+    assert snapshot(out) == before
+    assert rc == 2 and "config.json is not valid JSON" in one_line_error(err, "train.py")
+    rc = evaluate_script.main(["--model", str(out), "--eps-grid", "0.05", "--episodes", "1",
+                               "--no-plot"])
+    assert rc == 2
+    assert "config.json is not valid JSON" in one_line_error(capsys.readouterr().err,
+                                                             "evaluate.py")

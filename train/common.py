@@ -113,6 +113,19 @@ def load_hyperparams(algo: str, env_id: str, path: str | None = None) -> dict[st
     return dict(data[env_id])
 
 
+def read_config(path: Path) -> dict[str, Any]:
+    """A run's ``config.json``; :class:`InvalidParameterError` naming the file where it is not a
+    JSON object."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InvalidParameterError(f"{path} is not valid JSON ({exc}); is it a run's "
+                                    "config.json?") from None
+    if not isinstance(data, dict):
+        raise InvalidParameterError(f"{path} is not a run's config.json (not a JSON object)")
+    return data
+
+
 def atomic_write(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` atomically (a crash never leaves a half-written file)."""
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import json
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from common import (  # noqa: E402
     atomic_write,
     check_filter,
     env_kwargs,
+    read_config,
     run_cli,
     set_torch_threads,
 )
@@ -72,7 +72,10 @@ def load_run(run: Path, which: str = "final"):
     cfg_path = run / "config.json"
     if not cfg_path.exists() or not model_path.exists():
         raise MissingRunFileError(f"{run} is not a finished run: need config.json and model.zip")
-    config = json.loads(cfg_path.read_text())
+    config = read_config(cfg_path)
+    if not isinstance(config.get("args"), dict) or not isinstance(config.get("hyperparams"), dict):
+        raise InvalidParameterError(f"{cfg_path} lacks the 'args' and 'hyperparams' train.py "
+                                    "writes")
     if config["hyperparams"].get("normalize") and not stats.exists():
         other = "--which final" if which == "best" and model_path.name.startswith("best_") else None
         raise MissingRunFileError(

@@ -50,6 +50,7 @@ from common import (  # noqa: E402
     check_filter,
     env_kwargs,
     load_hyperparams,
+    read_config,
     run_cli,
     seed_everything,
     set_torch_threads,
@@ -237,7 +238,7 @@ def check_resume_provenance(args: argparse.Namespace, hp: dict[str, Any], out: P
     cfg = out / "config.json"
     if not cfg.is_file():
         return
-    config = json.loads(cfg.read_text())
+    config = read_config(cfg)
     old_args = config.get("args", {})
     diffs = [f"--{key.replace('_', '-')} {getattr(args, key)} (run: {old_args[key]})"
              for key in RESUME_KEYS if key in old_args and old_args[key] != getattr(args, key)]
