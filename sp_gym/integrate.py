@@ -384,22 +384,25 @@ class Integrator:
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        # compiled closures and views are rebuilt, not pickled; only the current law's context
-        # travels (the others are rebuilt fresh when installed again)
-        for name in ("_step", "_slots", "x", "z", "out", "stats", "u"):
+        # compiled closures and views are rebuilt, not pickled: every law's context travels
+        for name in ("_step", "layout", "ctx", "x", "z", "out", "stats", "u"):
             del state[name]
+        state["_slots"] = [(s[0], s[2], s[3]) for s in self._slots.values()]
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        slots = state.pop("_slots")
         self.__dict__.update(state)
         n_x = self.system.n_x
         self.x = self.y[:n_x]
         self.z = self.y[n_x:]
-        step, _ = get_stepper(self.system, self.feedback)
-        o = self.layout.offsets["out"]
-        out = self.ctx[o:o + OUT_U + self.system.n_u]
-        self._slots = {id(self.feedback): (self.feedback, step, self.layout, self.ctx, out,
-                                           out[OUT_STATS:OUT_STATS + N_STATS], out[OUT_U:])}
+        self._slots = {}
+        for feedback, layout, ctx in slots:
+            step, _ = get_stepper(self.system, feedback)
+            o = layout.offsets["out"]
+            out = ctx[o:o + OUT_U + self.system.n_u]
+            self._slots[id(feedback)] = (feedback, step, layout, ctx, out,
+                                         out[OUT_STATS:OUT_STATS + N_STATS], out[OUT_U:])
         self.set_feedback(self.feedback)
 
     def step(self, a: np.ndarray) -> bool:

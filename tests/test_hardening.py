@@ -74,8 +74,8 @@ def test_applied_is_the_input_the_base_env_applied_behind_rescale_action(rate: s
         a = rng.uniform(-1.0, 1.0, size=2)
         x0 = base.unwrapped.x
         _, _, term, _, info = env.step(a)
-        volts = 60.0 * a  # what RescaleAction sends on
-        np.testing.assert_allclose(info["filter/nominal"], volts, rtol=1e-12)
+        volts = info["filter/nominal"]  # what RescaleAction sent on (float32 arithmetic)
+        np.testing.assert_allclose(volts, 60.0 * a, rtol=1e-6)
         np.testing.assert_array_equal(info["filter/applied"], info["u"])
         assert np.all(np.abs(info["filter/applied"]) <= 60.0)
         if rate == "step":  # the held input is the filter of the volts at the step's start
@@ -114,6 +114,21 @@ def test_osqp_same_seed_same_results_across_resets() -> None:
     first = episode()
     env.step(np.array([-3.0]))  # warm start elsewhere
     np.testing.assert_array_equal(episode(), first)
+
+
+def test_osqp_filter_after_reset_equals_a_fresh_one() -> None:
+    arm = ArmSystem()
+    rng = np.random.default_rng(0)
+    xs = [np.concatenate([rng.uniform([0.0, -1.3], [3.2, 1.3]), rng.normal(size=2) * 2.0])
+          for _ in range(100)]
+    uds = [rng.uniform(-60, 60, 2) for _ in range(100)]
+    used = OSQPFilter(arm, u_max=60.0)
+    first = np.array([used(x, u).u for x, u in zip(xs, uds)])
+    used.reset()
+    again = np.array([used(x, u).u for x, u in zip(xs, uds)])
+    fresh = OSQPFilter(arm, u_max=60.0)
+    np.testing.assert_array_equal(again, first)
+    np.testing.assert_array_equal(np.array([fresh(x, u).u for x, u in zip(xs, uds)]), first)
 
 
 # -- input bounds -----------------------------------------------------------------------------------
@@ -277,8 +292,9 @@ def test_cli_bad_input_is_one_line_without_traceback(argv, match) -> None:
     res = _cli(*argv)
     assert res.returncode == 2
     assert "Traceback" not in res.stderr
-    assert match in res.stderr
-    assert len(res.stderr.strip().splitlines()) <= 3  # argparse: usage + error; ours: one line
+    assert match in res.stderr.strip().splitlines()[-1]  # the error is the last line
+    if not argv[1].startswith("--steps") and "--steps" not in argv:
+        assert len(res.stderr.strip().splitlines()) == 1  # ours: one line (argparse adds usage)
 
 
 def test_cli_version() -> None:

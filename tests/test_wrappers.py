@@ -296,7 +296,12 @@ def test_dummy_vec_env(env_id: str) -> None:
         for i, info in enumerate(infos):
             base = venv.envs[i].unwrapped
             alpha, eta = FILTER_DEFAULTS[env_id]
-            assert _resid(base.system, base.x, info["filter/applied"], alpha, eta) > 0
+            u = info["filter/applied"]
+            resid = _resid(base.system, base.x, u, alpha, eta)
+            if np.all(np.abs(u) < base.action_space.high):
+                assert resid > 0  # the smooth filter meets the condition strictly ...
+            else:  # ... and a bound makes it hold with equality (the box's projection)
+                assert np.all(np.abs(u) <= base.action_space.high) and resid >= -1e-9
     venv.close()
 
 
@@ -317,7 +322,7 @@ def test_subproc_vec_env(env_id: str, start_method: str) -> None:
             intervened |= any(info["filter/intervened"] for info in infos)
         assert intervened
         assert venv.get_attr("n_steps") == [5, 5]
-        # the child envs run the filter as their inner feedback
+        # the child envs' wrappers run the filter as the inner feedback of their own steps
         names = [fb.name for fb in venv.get_attr("feedback")]
         assert all(name != HOLD.name and "qp" in name for name in names)
     finally:

@@ -216,18 +216,26 @@ def project_halfspace_box(a, b, t, lo, hi, u_out):
 def apply_filter_bounded(a, b, u_des, method, sigma, bounded, lo, hi, t, u_out):
     """:func:`apply_filter`, then (``bounded``) the input bounds ``lo <= u <= hi``.
 
-    The bounded input is the exact projection (:func:`project_halfspace_box`) onto
+    Where the unbounded filter's input lies in the box it is kept (bit-identical to
+    :func:`apply_filter`; for ``qp`` it is then also the exact box-constrained CBF-QP's
+    solution). Otherwise the input is the exact projection (:func:`project_halfspace_box`) onto
     :math:`\\{a + b^\\top u \\ge 0\\} \\cap [lo, hi]` of ``u_des`` for ``qp`` (the exact
-    box-constrained CBF-QP) and of the smooth filter's output for the smooth methods (unchanged
-    where that output lies in the box). Where no input in the box satisfies the condition, the
-    least-violating input in the box, status ``INFEASIBLE``; a ``FALLBACK`` returns the nominal
-    saturated to the box. ``t`` is scratch of ``n_u`` entries. Unbounded, bit-identical to
-    :func:`apply_filter`.
+    box-constrained CBF-QP) and of the smooth filter's output for the smooth methods (the
+    condition then holds with equality, up to rounding, where a bound is active). Where no input
+    in the box satisfies the condition, the least-violating input in the box, status
+    ``INFEASIBLE``; a ``FALLBACK`` returns the nominal saturated to the box. ``t`` is scratch of
+    ``n_u`` entries.
     """
     status, corr = apply_filter(a, b, u_des, method, sigma, u_out)
     if not bounded:
         return status, corr
     n = u_des.shape[0]
+    inside = True
+    for i in range(n):
+        if not lo[i] <= u_out[i] <= hi[i]:
+            inside = False
+    if inside:
+        return status, corr
     if status == 3:
         for i in range(n):
             u_out[i] = _clip(u_des[i], lo[i], hi[i])
@@ -345,7 +353,7 @@ def check_bounds(n_u: int, u_min: Any, u_max: Any) -> tuple[np.ndarray, np.ndarr
     """Validate input bounds ``u_min <= u <= u_max``; ``(lo, hi)`` of shape ``(n_u,)`` or ``None``.
 
     ``u_max`` is a number or ``n_u`` numbers; ``u_min`` defaults to ``-u_max``. Both ``None``:
-    unbounded. An infinite bound is allowed on one side; ``lo < hi`` everywhere.
+    unbounded. Both finite, ``lo < hi`` everywhere.
     """
     if u_max is None and u_min is None:
         return None
@@ -360,10 +368,10 @@ def check_bounds(n_u: int, u_min: Any, u_max: Any) -> tuple[np.ndarray, np.ndarr
         raise InvalidParameterError(
             f"input bounds must be numbers or {n_u} numbers each, got u_min={u_min!r}, "
             f"u_max={u_max!r}") from None
-    if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or not np.all(lo < hi):
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
         raise InvalidParameterError(
-            f"input bounds need u_min < u_max (not NaN) for every input, got u_min={lo.tolist()}, "
-            f"u_max={hi.tolist()}")
+            f"input bounds must be finite with u_min < u_max for every input, got "
+            f"u_min={lo.tolist()}, u_max={hi.tolist()}")
     return lo, hi
 
 
@@ -546,8 +554,10 @@ class OSQPFilter:
         if n_b:
             self._l[self.n_c:] = self.u_min
             self._u[self.n_c:] = self.u_max
+        # a fixed adaptive_rho_interval: OSQP's default (0) adapts rho on a timer, so the same
+        # problem could take other iterations and give other last digits from run to run
         settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
-                        warm_starting=True, max_iter=20000)
+                        warm_starting=True, max_iter=20000, adaptive_rho_interval=25)
         self._setups: list[tuple[tuple[Any, ...], dict[str, Any]]] = [
             ((sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern, self._l.copy(),
               self._u.copy()), settings)]
@@ -589,7 +599,7 @@ class OSQPFilter:
 
         self._prob, self._prob2 = osqp.OSQP(), osqp.OSQP()
         for prob, (args, settings) in zip((self._prob, self._prob2), self._setups, strict=True):
-            prob.setup(*args, **settings)
+            prob.setup(*(arg.copy() for arg in args), **settings)  # setup may scale in place
 
     def conditions(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(a (N,), B (N, n_u))`` of the enforced conditions at ``x``."""

@@ -18,6 +18,7 @@ from sp_gym.integrate import (
     STAT_INFEASIBLE,
     STAT_INTERVENED,
     STAT_MAX_CORRECTION,
+    Feedback,
 )
 from sp_gym.safety.filters import (
     METHODS,
@@ -199,6 +200,12 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         self.n_steps = 0
         self.n_interventions = 0
         self.n_fallbacks = 0
+
+    @property
+    def feedback(self) -> Feedback:
+        """The stage feedback law this wrapper installs in the base env during its ``step``
+        (:data:`~sp_gym.integrate.HOLD` for ``rate="step"``, whose filter acts once per step)."""
+        return self._feedback
 
     def _filter_held(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
         """The ``rate="step"`` action filter installed in the base env during :meth:`step`."""
