@@ -8,12 +8,15 @@ same functions uncompiled: identical results, about 100x slower, useful for debu
 
 from __future__ import annotations
 
-import functools
-import hashlib
 import os
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, TypeVar
+
+from sp_gym import _cache
+from sp_gym._cache import cache_dir, compile_subject
+
+__all__ = ["HAVE_NUMBA", "cache_dir", "compile_subject", "is_compiled", "njit", "njit_alloc",
+           "njit_inline", "njit_inline_nocache", "njit_lanes", "njit_nocache", "stack_buffer"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -38,78 +41,17 @@ except ImportError:  # pragma: no cover
 #: needs. The few kernels that allocate use :func:`njit_alloc`.
 #: (Fused multiply-adds, ``fastmath={"contract"}``, were tried and left out: 3% faster, but the
 #: same formula then rounds differently where it is compiled into different callers.)
-_KERNEL_OPTIONS: dict[str, Any] = {"cache": True, "nogil": True, "_nrt": False}
+#: (``cache`` is off here: :func:`_cached` installs sp_gym's own disk cache, see
+#: :mod:`sp_gym._cache`.)
+_KERNEL_OPTIONS: dict[str, Any] = {"cache": False, "nogil": True, "_nrt": False}
 
 
-_ROOT = Path(__file__).resolve().parent
+def _cached(disp: Any) -> Any:
+    """Put a fresh dispatcher under sp_gym's kernel cache (:func:`sp_gym._cache.install`).
 
-
-def cache_dir() -> Path:
-    """Where compiled kernels are cached: ``$SP_GYM_CACHE_DIR``, default ``~/.cache/sp_gym/kernels``."""
-    env = os.environ.get("SP_GYM_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "sp_gym" / "kernels"
-
-
-@functools.cache
-def source_digest() -> str:
-    """Digest of every sp_gym source file and the numba version: the cache key of all kernels.
-
-    Numba keys its on-disk cache on the caching function's own file and bytecode only. A kernel
-    that inlines or calls kernels of other files (the arm's dynamics inline
-    :func:`sp_gym._fastmath.sincos`; a generated stepper calls everything) would otherwise keep
-    running stale machine code after any of those files changed, also across upgrades. So every
-    sp_gym kernel is cached under this digest (see :class:`_PackageCacheLocator`), and the
-    generated modules carry it in their names.
+    (With ``NUMBA_DISABLE_JIT`` numba hands back the plain function: nothing to cache.)
     """
-    h = hashlib.sha256()
-    for path in sorted(_ROOT.rglob("*.py")):
-        h.update(str(path.relative_to(_ROOT)).encode())
-        h.update(path.read_bytes())
-    h.update((_numba.__version__ if _numba is not None else "none").encode())
-    return h.hexdigest()[:16]
-
-
-if _numba is not None:
-    from numba.core import caching as _caching
-
-    class _PackageCacheLocator(_caching._CacheLocator):
-        """Numba cache locator for sp_gym's own kernels: ``cache_dir()/numba/<digest>/...``.
-
-        Tried before numba's own locators; declines (``None``) every function outside sp_gym.
-        """
-
-        def __init__(self, py_func: Callable[..., Any], py_file: str) -> None:
-            self._lineno = py_func.__code__.co_firstlineno
-            rel = Path(py_file).resolve().relative_to(_ROOT).with_suffix("")
-            self._path = str(cache_dir() / "numba" / source_digest() / rel)
-
-        def get_cache_path(self) -> str:
-            return self._path
-
-        def get_source_stamp(self) -> str:
-            return source_digest()
-
-        def get_disambiguator(self) -> str:
-            return str(self._lineno)
-
-        @classmethod
-        def from_function(cls, py_func: Callable[..., Any], py_file: str) -> _PackageCacheLocator | None:
-            try:
-                Path(py_file).resolve().relative_to(_ROOT)
-            except (ValueError, OSError):
-                return None
-            self = cls(py_func, py_file)
-            try:
-                self.ensure_cache_path()
-            except OSError:
-                return None  # unwritable: numba's own locators decide
-            return self
-
-    if _PackageCacheLocator not in _caching.CacheImpl._locator_classes:
-        _caching.CacheImpl._locator_classes.insert(0, _PackageCacheLocator)
+    return _cache.install(disp) if is_compiled(disp) else disp
 
 
 def njit(func: F) -> F:
@@ -119,14 +61,14 @@ def njit(func: F) -> F:
     """
     if _numba is None:
         return func
-    return _numba.njit(**_KERNEL_OPTIONS)(func)  # type: ignore[return-value]
+    return _cached(_numba.njit(**_KERNEL_OPTIONS)(func))  # type: ignore[no-any-return]
 
 
 def njit_alloc(func: F) -> F:
     """Like :func:`njit` for a kernel that allocates arrays (with the NRT; not for hot paths)."""
     if _numba is None:
         return func
-    return _numba.njit(cache=True, nogil=True)(func)  # type: ignore[return-value]
+    return _cached(_numba.njit(nogil=True)(func))  # type: ignore[no-any-return]
 
 
 def njit_inline(func: F) -> F:
@@ -140,21 +82,21 @@ def njit_inline(func: F) -> F:
     """
     if _numba is None:
         return func
-    return _numba.njit(**_KERNEL_OPTIONS, inline="always")(func)  # type: ignore[return-value]
+    return _cached(_numba.njit(**_KERNEL_OPTIONS, inline="always")(func))  # type: ignore[no-any-return]
 
 
 def njit_inline_nocache(func: F) -> F:
     """:func:`njit_inline` for a closure built at run time (not cached)."""
     if _numba is None:
         return func
-    return _numba.njit(**{**_KERNEL_OPTIONS, "cache": False}, inline="always")(func)  # type: ignore[return-value]
+    return _numba.njit(**_KERNEL_OPTIONS, inline="always")(func)  # type: ignore[return-value]
 
 
 def njit_nocache(func: F) -> F:
     """Compile a closure built at run time (closures cannot be cached on disk)."""
     if _numba is None:
         return func
-    return _numba.njit(**{**_KERNEL_OPTIONS, "cache": False})(func)  # type: ignore[return-value]
+    return _numba.njit(**_KERNEL_OPTIONS)(func)  # type: ignore[return-value]
 
 
 def is_compiled(func: Callable[..., Any]) -> bool:
@@ -172,7 +114,8 @@ def njit_lanes(func: F) -> F:
     """Like :func:`njit` with ``error_model="numpy"`` and the NRT (see above)."""
     if _numba is None:
         return func
-    return _numba.njit(**{**_KERNEL_OPTIONS, "_nrt": True}, error_model="numpy")(func)  # type: ignore[return-value]
+    return _cached(_numba.njit(**{**_KERNEL_OPTIONS, "_nrt": True},  # type: ignore[no-any-return]
+                               error_model="numpy")(func))
 
 
 if _numba is not None:

@@ -63,13 +63,14 @@ def test_arm_angles_match_extended_precision():
 
 
 @pytest.mark.skipif(not HAVE_NUMBA, reason="generated modules need numba")
-def test_generated_module_name_follows_the_package_source(monkeypatch, tmp_path):
+def test_generated_module_name_follows_its_dependencies(monkeypatch, tmp_path):
     monkeypatch.setenv("SP_GYM_CACHE_DIR", str(tmp_path))
     bindings = {"slow": arm_mod.slow}
     a = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
-    assert _codegen.source_digest() in (tmp_path / f"{a.__name__}.py").read_text()
-    # a changed kernel source anywhere in the package gives a new module (a fresh numba cache)
-    monkeypatch.setattr(_codegen, "source_digest", lambda: "0123456789abcdef")
+    digest = _codegen.dependency_digest(("sp_gym._codegen", "sp_gym._jit", "sp_gym.systems.arm"))
+    assert f"# dependency digest {digest}" in (tmp_path / f"{a.__name__}.py").read_text()
+    # changed code in what the instance calls gives a new module (a fresh numba cache)
+    monkeypatch.setattr(_codegen, "dependency_digest", lambda mods: "0123456789abcdef")
     b = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
     assert b.__name__ != a.__name__
     assert "0123456789abcdef" in (tmp_path / f"{b.__name__}.py").read_text()

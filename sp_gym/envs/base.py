@@ -14,7 +14,7 @@ from typing import Any, ClassVar, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from sp_gym._jit import njit
+from sp_gym._jit import compile_subject, njit
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
     DEFAULT_ATOL,
@@ -99,6 +99,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         rtol: float = DEFAULT_RTOL,
         atol: float = DEFAULT_ATOL,
     ) -> None:
+        compile_subject(type(self).__name__.removesuffix("Env"))  # named if kernels compile
         self.system = system
         self.eps = check_eps(eps)
         self.dt = check_finite_positive("dt", dt)

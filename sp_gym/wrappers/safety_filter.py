@@ -8,7 +8,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from sp_gym._jit import is_compiled
+from sp_gym._jit import compile_subject, is_compiled
 from sp_gym.envs.base import SlowFastEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import (
@@ -133,6 +133,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         if not isinstance(base, SlowFastEnv):
             raise TypeError(
                 f"CBFSafetyFilter needs an sp_gym slow-fast env, got {type(base).__name__}")
+        compile_subject(f"{type(base).__name__.removesuffix('Env')} + CBF filter ({method})")
         if not getattr(base, "supports_cbf_filter", True):
             raise TypeError(
                 f"CBFSafetyFilter: {type(base).__name__}'s action is not the physical input "
