@@ -1,0 +1,134 @@
+"""Cold and warm start times of every sp_gym env, unfiltered and with ``CBFSafetyFilter``.
+
+Run from a checkout: ``python benchmarks/cold_start.py`` (``--envs sp_gym/Toy-v0`` for some,
+``--repeat 2`` for several cold/warm pairs, ``--kernels 8`` for the slowest kernels of each
+cold start). Every measurement is a fresh Python process that imports sp_gym, makes the env
+(wrapped in ``CBFSafetyFilter(method="qp")`` for the filtered rows), resets it and steps it
+once:
+
+* **cold**: with an empty temporary cache directory (``SP_GYM_CACHE_DIR``): every kernel is
+  compiled;
+* **warm**: a second process on the cache the cold one left: every kernel is loaded.
+
+Per-kernel compile times come from numba's ``numba:compile`` events in the cold process:
+``total`` includes the kernels compiled while compiling this one (its callees), ``self``
+excludes them; inlined helpers (``inline="always"``) compile as part of their callers. The
+machine's load changes these timings by tens of percent: repeat, and compare ranges.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVS = ("sp_gym/Toy-v0", "sp_gym/ArmMotor-v0", "sp_gym/PlantOptimizer-v0")
+
+
+def child(env_id: str, filtered: bool) -> None:
+    """Import, make, reset and step one env; print the phases' times and the compilations."""
+    t0 = time.perf_counter()
+    from numba.core import event
+
+    compiles: list[dict[str, Any]] = []
+    stack: list[list[float]] = []  # [start, time in callees] per compilation in progress
+
+    class _Timer(event.Listener):
+        def on_start(self, ev: event.Event) -> None:
+            stack.append([time.perf_counter(), 0.0])
+
+        def on_end(self, ev: event.Event) -> None:
+            start, inner = stack.pop()
+            total = time.perf_counter() - start
+            if stack:
+                stack[-1][1] += total
+            disp = ev.data["dispatcher"]
+            name = f"{disp.py_func.__module__}:{disp.py_func.__qualname__}"
+            compiles.append({"kernel": name, "total": total, "self": total - inner})
+
+    event.register("numba:compile", _Timer())
+    import gymnasium as gym
+    import numpy as np
+
+    import sp_gym  # noqa: F401
+
+    t1 = time.perf_counter()
+    env = gym.make(env_id)
+    if filtered:
+        from sp_gym.wrappers import CBFSafetyFilter
+
+        env = CBFSafetyFilter(env, method="qp")
+    t2 = time.perf_counter()
+    env.reset(seed=0)
+    t3 = time.perf_counter()
+    env.step(np.zeros(env.action_space.shape))
+    t4 = time.perf_counter()
+    print("RESULT " + json.dumps({"import": t1 - t0, "make": t2 - t1, "reset": t3 - t2,
+                                  "step": t4 - t3, "total": t4 - t0, "compiles": compiles}))
+
+
+def measure(env_id: str, filtered: bool, cache: str) -> dict[str, Any]:
+    """One fresh process with ``SP_GYM_CACHE_DIR=cache``; its RESULT and wall time."""
+    env = {**os.environ, "SP_GYM_CACHE_DIR": cache,
+           "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    cmd = [sys.executable, __file__, "--child", env_id] + (["--filtered"] if filtered else [])
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr}")
+    line = next(s for s in proc.stdout.splitlines() if s.startswith("RESULT "))
+    return {**json.loads(line[len("RESULT "):]), "wall": wall}
+
+
+def _range(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:7.2f}"
+    return f"{min(values):6.2f}-{max(values):.2f} (median {statistics.median(values):.2f})"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--envs", nargs="*", default=list(ENVS))
+    ap.add_argument("--repeat", type=int, default=1, help="cold/warm pairs per row")
+    ap.add_argument("--kernels", type=int, default=6, help="slowest kernels listed per row")
+    ap.add_argument("--unfiltered-only", action="store_true")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--filtered", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child(args.child, args.filtered)
+        return
+    rows = []
+    for env_id in args.envs:
+        for filtered in (False,) if args.unfiltered_only else (False, True):
+            label = env_id + (" + CBFSafetyFilter(qp)" if filtered else "")
+            cold, warm = [], []
+            for _ in range(args.repeat):
+                with tempfile.TemporaryDirectory(prefix="sp_gym_cold_") as cache:
+                    cold.append(measure(env_id, filtered, cache))
+                    warm.append(measure(env_id, filtered, cache))
+            rows.append((label, cold, warm))
+            print(f"{label}: cold {_range([r['wall'] for r in cold])} s, "
+                  f"warm {_range([r['wall'] for r in warm])} s", flush=True)
+            slowest = sorted(cold[-1]["compiles"], key=lambda c: -c["self"])[:args.kernels]
+            for c in slowest:
+                print(f"    {c['self']:7.2f} s self {c['total']:7.2f} s total  {c['kernel']}")
+    print("\n| env | cold start (s) | warm start (s) | cold: compiling (s) |")
+    print("|---|---|---|---|")
+    for label, cold, warm in rows:
+        compiling = [sum(c["self"] for c in r["compiles"]) for r in cold]
+        print(f"| {label} | {_range([r['wall'] for r in cold])} | "
+              f"{_range([r['wall'] for r in warm])} | {_range(compiling)} |")
+
+
+if __name__ == "__main__":
+    main()
