@@ -381,8 +381,10 @@ if _caching is not None:
             subpath, file = owner
             if subpath.startswith("generated"):
                 stamp = _generated_digest(file)
-            else:
-                stamp = dependency_digest((py_func.__module__,))
+            else:  # the module's name from its path (``__module__`` is "__main__" under -m)
+                parts = Path(subpath).parts
+                modname = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+                stamp = dependency_digest((modname,))
             return cls(subpath, stamp)
 
     class _KernelCacheImpl(_caching.CompileResultCacheImpl):
