@@ -40,6 +40,7 @@ from sp_gym._jit import (
     is_compiled,
     njit_inline_nocache,
     njit_nocache,
+    unliteral,
 )
 
 PREFIX = GENERATED_PREFIX
@@ -133,6 +134,7 @@ def instantiate(template: str, bindings: Mapping[str, Any], constants: Mapping[s
             "import numpy as np",
             "from sp_gym._jit import njit as jit",
             "from sp_gym._jit import njit_inline as jit_inline",
+            "from sp_gym._jit import unliteral",
             "from sp_gym._codegen import resolve as _resolve",
         ]
         lines += [f"{name} = _resolve({ref!r})" for name, ref in sorted({**refs, **shared}.items())]
@@ -158,6 +160,7 @@ def instantiate(template: str, bindings: Mapping[str, Any], constants: Mapping[s
     namespace: dict[str, Any] = {
         "math": math, "np": np, "jit": njit_nocache if compiled else _identity,
         "jit_inline": njit_inline_nocache if compiled else _identity,
+        "unliteral": unliteral if compiled else _identity,
         "__name__": f"{template}_instance",
     }
     namespace.update({name: resolve(ref) for name, ref in shared.items()})

@@ -16,7 +16,8 @@ from sp_gym import _cache
 from sp_gym._cache import cache_dir, compile_subject
 
 __all__ = ["HAVE_NUMBA", "cache_dir", "compile_subject", "is_compiled", "njit", "njit_alloc",
-           "njit_inline", "njit_inline_nocache", "njit_lanes", "njit_nocache", "stack_buffer"]
+           "njit_inline", "njit_inline_nocache", "njit_lanes", "njit_nocache", "stack_buffer",
+           "unliteral"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -140,5 +141,28 @@ if _numba is not None:
             return _cgutils.alloca_once(builder, context.get_value_type(_types.float64), size=n)
 
         return _types.CPointer(_types.float64)(size), codegen
+
+    @_intrinsic
+    def unliteral(typingctx: Any, value: Any) -> Any:  # noqa: ARG001
+        """``value`` typed as its plain type (``bool``, ``int64``), not as a literal.
+
+        Numba types a constant argument (``False``, ``-1``) as a literal and compiles a called
+        kernel once per combination of literal arguments: the stepper's called ``substep`` was
+        compiled three times (``(False, True)``, ``(False, False)``, ``arg`` -1 or int64), about
+        two thirds of the arm's cold start. Passing ``unliteral(False)`` gives one
+        specialisation; the values, and so the results, are the same.
+        """
+        plain = _types.unliteral(value)
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:  # noqa: ARG001
+            if isinstance(value, _types.Literal):
+                return context.get_constant(plain, value.literal_value)
+            return args[0]
+
+        return plain(value), codegen
 else:  # pragma: no cover - without numba the lane kernels are never called
     stack_buffer = None
+
+    def unliteral(value: Any) -> Any:
+        """Identity (see the numba version)."""
+        return value

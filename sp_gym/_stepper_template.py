@@ -4,7 +4,7 @@ Not imported directly. Each (system, feedback law) pair gets its own instance in
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
 values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
 ``jac_z``, ``switch``, ``fast_mode``, ``barrier``, the feedback kernel ``fb``, the dimensions
-``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and, from
+``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline``, ``unliteral`` and, from
 :mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``, the ``OUT_*``
 offsets and the context's header slots ``HDR_*``, ``ADAPT_H_LAST``. A cacheable instance is a
 generated module file, so numba's on-disk cache works for it (closures are never cached).
@@ -198,7 +198,8 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     h_coef = -1.0  # the sub-step that coef_t currently holds
     # the margins are folded in at every evaluated stage (the first stage of a sub-step is its
     # start), from the first-stage cache of an accepted adaptive sub-step, and at the end
-    best, arg = math.inf, -1
+    best, arg = math.inf, unliteral(-1)  # plain types: one specialisation of substep
+    no, yes = unliteral(False), unliteral(True)
     h = h_max
     if adaptive and 0.0 < adapt[2] < h_max:
         h = adapt[2]
@@ -250,7 +251,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     z[i] = z0[i]
                 etd_coefficients(diag, eps, theta * h, coef_t)
                 substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                        work, bmat, best, arg, False, True, zm)
+                        work, bmat, best, arg, no, yes, zm)
                 f_t = switch(z, x, zm, p)
                 if abs(f_t) <= 1e-14 * (1.0 + abs(d0)) or hi - lo < 1e-13:
                     break
@@ -270,11 +271,11 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             for i in range(n_z):
                 z[i] = z0[i]
             best, arg = substep(x, z, a, eps, theta * h, coef_t, diag, p, fp, stats, u, cval,
-                                work, bmat, best, arg, False, True, zm)
+                                work, bmat, best, arg, no, yes, zm)
             project(z, p)
             etd_coefficients(diag, eps, (1.0 - theta) * h, coef_t)
             best, arg = substep(x, z, a, eps, (1.0 - theta) * h, coef_t, diag, p, fp, stats,
-                                u, cval, work, bmat, best, arg, False, False, z0)
+                                u, cval, work, bmat, best, arg, no, no, z0)
             h_coef = -1.0
             if stiff:
                 project(z, p)
