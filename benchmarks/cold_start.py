@@ -65,6 +65,10 @@ def child(env_id: str, filtered: bool) -> None:
     if filtered:
         from sp_gym.wrappers import CBFSafetyFilter
 
+        if not getattr(env.unwrapped, "supports_cbf_filter", True):
+            print("RESULT " + json.dumps({"skipped": "this env's action is not the input"}))
+            return
+
         env = CBFSafetyFilter(env, method="qp")
     t2 = time.perf_counter()
     env.reset(seed=0)
@@ -115,7 +119,12 @@ def main() -> None:
             for _ in range(args.repeat):
                 with tempfile.TemporaryDirectory(prefix="sp_gym_cold_") as cache:
                     cold.append(measure(env_id, filtered, cache))
+                    if "skipped" in cold[-1]:
+                        break
                     warm.append(measure(env_id, filtered, cache))
+            if "skipped" in cold[-1]:
+                print(f"{label}: skipped ({cold[-1]['skipped']})", flush=True)
+                continue
             rows.append((label, cold, warm))
             print(f"{label}: cold {_range([r['wall'] for r in cold])} s, "
                   f"warm {_range([r['wall'] for r in warm])} s", flush=True)

@@ -37,7 +37,7 @@ import os
 import pickle
 import sys
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -246,6 +246,7 @@ def module_closure(modname: str) -> tuple[str, ...]:
     return tuple(sorted(seen))
 
 
+@functools.cache
 def _versions() -> str:
     import llvmlite
     import numba
@@ -592,9 +593,3 @@ def install(disp: Any) -> Any:
 
     disp.compile = compile
     return disp
-
-
-def cached_files(root: Path | None = None) -> Iterable[Path]:
-    """The numba cache files (``.nbi``, ``.nbc``) under ``root`` (default: the cache directory)."""
-    base = (root or cache_dir()) / "numba"
-    return sorted(p for p in base.rglob("*") if p.suffix in (".nbi", ".nbc"))
