@@ -13,7 +13,9 @@ once:
 Per-kernel compile times come from numba's ``numba:compile`` events in the cold process:
 ``total`` includes the kernels compiled while compiling this one (its callees), ``self``
 excludes them; inlined helpers (``inline="always"``) compile as part of their callers. The
-machine's load changes these timings by tens of percent: repeat, and compare ranges.
+machine's load changes wall times by tens of percent (more on a shared 2-core host): repeat,
+compare ranges, and prefer the CPU times (``cpu``: the process's CPU seconds), which load
+changes far less.
 """
 
 from __future__ import annotations
@@ -39,20 +41,24 @@ def child(env_id: str, filtered: bool) -> None:
     from numba.core import event
 
     compiles: list[dict[str, Any]] = []
-    stack: list[list[float]] = []  # [start, time in callees] per compilation in progress
+    # [wall start, cpu start, wall in callees, cpu in callees] per compilation in progress
+    stack: list[list[float]] = []
 
     class _Timer(event.Listener):
         def on_start(self, ev: event.Event) -> None:
-            stack.append([time.perf_counter(), 0.0])
+            stack.append([time.perf_counter(), time.process_time(), 0.0, 0.0])
 
         def on_end(self, ev: event.Event) -> None:
-            start, inner = stack.pop()
+            start, cpu_start, inner, cpu_inner = stack.pop()
             total = time.perf_counter() - start
+            cpu = time.process_time() - cpu_start
             if stack:
-                stack[-1][1] += total
+                stack[-1][2] += total
+                stack[-1][3] += cpu
             disp = ev.data["dispatcher"]
             name = f"{disp.py_func.__module__}:{disp.py_func.__qualname__}"
-            compiles.append({"kernel": name, "total": total, "self": total - inner})
+            compiles.append({"kernel": name, "total": total, "self": total - inner,
+                             "self_cpu": cpu - cpu_inner})
 
     event.register("numba:compile", _Timer())
     import gymnasium as gym
@@ -76,7 +82,8 @@ def child(env_id: str, filtered: bool) -> None:
     env.step(np.zeros(env.action_space.shape))
     t4 = time.perf_counter()
     print("RESULT " + json.dumps({"import": t1 - t0, "make": t2 - t1, "reset": t3 - t2,
-                                  "step": t4 - t3, "total": t4 - t0, "compiles": compiles}))
+                                  "step": t4 - t3, "total": t4 - t0, "cpu": time.process_time(),
+                                  "compiles": compiles}))
 
 
 def measure(env_id: str, filtered: bool, cache: str) -> dict[str, Any]:
@@ -126,16 +133,19 @@ def main() -> None:
                 print(f"{label}: skipped ({cold[-1]['skipped']})", flush=True)
                 continue
             rows.append((label, cold, warm))
-            print(f"{label}: cold {_range([r['wall'] for r in cold])} s, "
+            print(f"{label}: cold {_range([r['wall'] for r in cold])} s "
+                  f"(cpu {_range([r['cpu'] for r in cold])} s), "
                   f"warm {_range([r['wall'] for r in warm])} s", flush=True)
             slowest = sorted(cold[-1]["compiles"], key=lambda c: -c["self"])[:args.kernels]
             for c in slowest:
-                print(f"    {c['self']:7.2f} s self {c['total']:7.2f} s total  {c['kernel']}")
-    print("\n| env | cold start (s) | warm start (s) | cold: compiling (s) |")
-    print("|---|---|---|---|")
+                print(f"    {c['self']:7.2f} s self ({c['self_cpu']:6.2f} s cpu) "
+                      f"{c['total']:7.2f} s total  {c['kernel']}")
+    print("\n| env | cold start (s) | cold, cpu (s) | warm start (s) | cold: compiling (s) |")
+    print("|---|---|---|---|---|")
     for label, cold, warm in rows:
         compiling = [sum(c["self"] for c in r["compiles"]) for r in cold]
         print(f"| {label} | {_range([r['wall'] for r in cold])} | "
+              f"{_range([r['cpu'] for r in cold])} | "
               f"{_range([r['wall'] for r in warm])} | {_range(compiling)} |")
 
 
