@@ -149,8 +149,9 @@ if _numba is not None:
         Numba types a constant argument (``False``, ``-1``) as a literal and compiles a called
         kernel once per combination of literal arguments: the stepper's called ``substep`` was
         compiled three times (``(False, True)``, ``(False, False)``, ``arg`` -1 or int64), about
-        two thirds of the arm's cold start. Passing ``unliteral(False)`` gives one
-        specialisation; the values, and so the results, are the same.
+        22 CPU seconds each. Passing ``unliteral(False)`` gives one specialisation (the arm's
+        cold start 120 -> 79 CPU seconds, ``benchmarks/cold_start.py``); the values, and so the
+        results, are the same.
         """
         plain = _types.unliteral(value)
 
