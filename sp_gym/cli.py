@@ -94,15 +94,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command; bad input (an :class:`UsageError` or any of sp_gym's own errors on a
-    value given here) prints ``sp-gym: error: ...`` on one line and returns 2, like argparse."""
-    from sp_gym.errors import SPGymError
+    """Run the command; bad input (an :class:`UsageError` or sp_gym's errors for an invalid
+    parameter, action or argument) prints ``sp-gym: error: ...`` on one line and returns 2,
+    like argparse. Anything else (a bug, a solver that cannot be set up) keeps its traceback."""
+    from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except (UsageError, SPGymError) as err:
+    except (UsageError, InvalidParameterError, InvalidActionError, UnknownArgumentError) as err:
         print(f"sp-gym: error: {err}", file=sys.stderr)
         return 2
 

@@ -179,6 +179,8 @@ class Feedback:
     factory_args: tuple[Any, ...] = ()
 
     def __reduce__(self) -> Any:
+        if self is HOLD:
+            return "HOLD"  # the module's singleton: ``feedback is HOLD`` holds after unpickling
         if self.factory is None:
             return (Feedback, (self.kernel, self.params, self.name))
         return (_rebuild_feedback, (self.factory, self.factory_args))

@@ -94,24 +94,30 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
         log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run the experiments; write ``out/summary.json``, one CSV per sweep and the figures.
 
-    Everything is written into a temporary directory beside ``out`` first and moved into
-    ``out`` (file by file, ``summary.json`` last) only once every experiment has finished: an
-    interrupted or failed run leaves ``out`` exactly as it was, never new CSVs beside an old
-    ``summary.json``.
+    Everything is written into a hidden temporary directory inside ``out`` first and moved into
+    ``out`` (one rename per file, ``summary.json`` last) only once every experiment and figure
+    has finished: a run interrupted or failed before then leaves ``out`` as it was (a new
+    ``out`` is removed again), never new CSVs beside an old ``summary.json``.
     """
     names = EXPERIMENTS if which == "all" else (which,)
     for n in names:
         if n not in EXPERIMENTS:
             raise ValueError(f"unknown experiment {n!r}; choose from {EXPERIMENTS + ('all',)}")
     out = Path(out)
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    work = Path(tempfile.mkdtemp(prefix=f".{out.resolve().name}.partial-", dir=out.parent))
+    # inside ``out``: the same file system, so the final moves are renames
+    work = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
     try:
         summary = _run_into(names, which, out, work, figures, log)
-        _move_into(work, out)
-    finally:
+    except BaseException:
         shutil.rmtree(work, ignore_errors=True)
+        if created and not any(out.iterdir()):
+            out.rmdir()
+        raise
+    _move_into(work, out)
+    work.rmdir()
     log(format_table(summary))
     log(f"wrote {out}/summary.json, CSVs and figures in {time.perf_counter() - t0:.1f} s")
     return summary

@@ -84,6 +84,31 @@ def test_applied_is_the_input_the_base_env_applied_behind_rescale_action(rate: s
             break
 
 
+@pytest.mark.parametrize("rate", ["stage", "step"])
+def test_inner_autoreset_step_passes_through_unfiltered(rate: str) -> None:
+    from gymnasium.wrappers import Autoreset
+
+    env = CBFSafetyFilter(Autoreset(gym.make(TOY, eps=0.05, max_episode_steps=3)), rate=rate)
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, term, trunc, info = env.step(np.array([4.0]))
+        assert "filter/applied" in info
+    assert trunc
+    obs, reward, term, trunc, info = env.step(np.array([4.0]))  # Autoreset resets instead
+    assert not any(k.startswith("filter/") for k in info) and not (term or trunc)
+    assert env.n_steps == 3
+    _, _, _, _, info = env.step(np.array([4.0]))  # and the next episode is filtered again
+    assert info["filter/intervened"]
+
+
+def test_hold_is_a_singleton_through_pickle() -> None:
+    import pickle
+
+    assert pickle.loads(pickle.dumps(HOLD)) is HOLD
+    env = pickle.loads(pickle.dumps(gym.make(TOY).unwrapped))
+    assert env.feedback is HOLD
+
+
 def _deterministic_check(env_id: str, method: str, rate: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # float32 bounds and the like: not what is tested here
@@ -236,6 +261,19 @@ def test_bounded_qp_is_the_box_constrained_qp() -> None:
     assert compared > 200
 
 
+def test_smooth_filter_at_the_bound_far_from_the_constraint_is_solved() -> None:
+    """The smooth filter nudges every nominal a little (here u = -5 - 1e-4); where the bound
+    takes that nudge back, the applied input is the nominal and the status says so."""
+    from sp_gym.systems import ToySystem
+
+    x, ud = [0.1], [-5.0]
+    unbounded = CBFFilter(ToySystem(), "half_sontag")(x, ud)
+    bounded = CBFFilter(ToySystem(), "half_sontag", u_max=5.0)(x, ud)
+    assert unbounded.intervened and unbounded.u[0] < -5.0
+    np.testing.assert_array_equal(bounded.u, ud)
+    assert bounded.status.name == "SOLVED" and bounded.correction == 0.0
+
+
 def test_infeasible_in_the_box_gives_the_least_violating_input_and_is_counted() -> None:
     env = CBFSafetyFilter(gym.make(TOY, eps=0.0), method="qp", rate="step", u_max=0.01)
     # at x = 0.99 the reduced toy x' = u needs -2 x u + (1 - x^2) - 0.1 >= 0, i.e. u <= -0.0405,
@@ -271,10 +309,22 @@ def test_stage_feedback_with_bounds_is_bit_identical_unbounded_when_inactive() -
     ({"eps": "0.1"}, "eps"),
     ({"substeps": 10 ** 9}, "substeps"),
     ({"obstacle_centres": "x"}, "obstacle_centres"),
+    ({"q_target": ["1", "2"]}, "q_target"),
 ])
 def test_constructor_arguments_of_the_wrong_type(kwargs, match) -> None:
     with pytest.raises(InvalidParameterError, match=match):
         gym.make(ARM, **kwargs)
+
+
+@pytest.mark.parametrize("bounds", [{"u_max": "60"}, {"u_max": [60.0, "60"]},
+                                    {"u_max": 60.0, "u_min": 60.0}, {"u_max": np.inf},
+                                    {"u_min": -1.0}])
+def test_bad_bounds_of_the_filters(bounds) -> None:
+    for make in (lambda: CBFFilter(ArmSystem(), "qp", **bounds),
+                 lambda: OSQPFilter(ArmSystem(), **bounds),
+                 lambda: filter_feedback(ArmSystem(), "qp", **bounds)):
+        with pytest.raises(InvalidParameterError, match="u_m"):
+            make()
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:

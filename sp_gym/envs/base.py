@@ -132,6 +132,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._action_filter: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
         #: The last validated action that reached :meth:`step` (float64, env units).
         self.last_action = np.zeros(system.n_u)
+        #: Steps taken since construction (a wrapper sees whether its inner env stepped).
+        self.n_steps_taken = 0
 
     # -- public attributes ---------------------------------------------------------------------
     @property
@@ -156,7 +158,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
 
     @property
     def feedback_stats(self) -> np.ndarray:
-        """Statistics the feedback law accumulated over the last step (``integrate.STAT_*``)."""
+        """Statistics the installed feedback law accumulated over its last step
+        (``integrate.STAT_*``). Each law keeps its own: after a filter wrapper's step (which
+        installs its law only for that step) read them from its ``info``, not here."""
         return self._integrator.stats.copy()
 
     def set_feedback(self, feedback: Feedback | None) -> None:
@@ -250,7 +254,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         a = self._check_action(action)
         it = self._integrator
         self._y_prev[:] = it.y
-        self.last_action = a
+        self.last_action = a.copy()
+        self.n_steps_taken += 1
         finite = it.step(a if self._action_filter is None else self._action_filter(it.x, a))  # False also beyond float32's range (see the stepper)
         out = it.out
         if not finite:

@@ -137,6 +137,10 @@ def apply_filter(a, b, u_des, method, sigma, u_out):
             u_out[i] = u_des[i]
         return (0 if psi >= 0.0 else 2), 0.0
     lam = filter_multiplier(psi, bb, method, sigma)
+    if not math.isfinite(lam):  # |b| so small that the multiplier overflows: the nominal
+        for i in range(n):
+            u_out[i] = u_des[i]
+        return 3, 0.0
     for i in range(n):
         u_out[i] = u_des[i] + lam * b[i]
     corr = abs(lam) * math.sqrt(bb)
@@ -236,23 +240,33 @@ def apply_filter_bounded(a, b, u_des, method, sigma, bounded, lo, hi, t, u_out):
             inside = False
     if inside:
         return status, corr
+    feasible = True
     if status == 3:
         for i in range(n):
             u_out[i] = _clip(u_des[i], lo[i], hi[i])
     else:
         for i in range(n):
             t[i] = u_des[i] if method == 0 else u_out[i]
-        if project_halfspace_box(a, b, t, lo, hi, u_out):
-            status = 0
-            for i in range(n):
-                if u_out[i] != u_des[i]:
-                    status = 1
-        else:
-            status = 2
+        feasible = project_halfspace_box(a, b, t, lo, hi, u_out)
     corr = 0.0
     for i in range(n):
         corr += (u_out[i] - u_des[i]) ** 2
-    return status, math.sqrt(corr)
+    corr = math.sqrt(corr)
+    if status == 3:
+        return 3, corr
+    if not feasible:
+        return 2, corr
+    if method == 0:  # exact: any change is an intervention
+        for i in range(n):
+            if u_out[i] != u_des[i]:
+                return 1, corr
+        return 0, corr
+    # the smooth methods' own threshold (apply_filter), so that a nominal at the bound far
+    # from the constraint counts as solved whether or not bounds are set
+    bb = 0.0
+    for i in range(n):
+        bb += b[i] * b[i]
+    return (1 if corr > 1e-9 * (1.0 + math.sqrt(bb)) else 0), corr
 
 
 @njit_inline
@@ -361,6 +375,8 @@ def check_bounds(n_u: int, u_min: Any, u_max: Any) -> tuple[np.ndarray, np.ndarr
         raise InvalidParameterError(
             f"u_min={u_min!r} needs u_max too (u_max alone gives symmetric bounds)")
     try:
+        if any(np.asarray(v).dtype.kind in "USO" for v in (u_min, u_max) if v is not None):
+            raise TypeError  # text: float("60") would pass
         hi = np.broadcast_to(np.asarray(u_max, dtype=np.float64), (n_u,)).copy()
         lo = -hi if u_min is None else np.broadcast_to(
             np.asarray(u_min, dtype=np.float64), (n_u,)).copy()
@@ -601,6 +617,10 @@ class OSQPFilter:
         for prob, (args, settings) in zip((self._prob, self._prob2), self._setups, strict=True):
             prob.setup(*(arg.copy() for arg in args), **settings)  # setup may scale in place
 
+    def _in_box(self, u: np.ndarray) -> np.ndarray:
+        """``u`` clipped to the bounds (OSQP meets them only to its tolerance)."""
+        return u if self.u_max is None else np.clip(u, self.u_min, self.u_max)
+
     def conditions(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """``(a (N,), B (N, n_u))`` of the enforced conditions at ``x``."""
         x = np.asarray(x, dtype=np.float64).reshape(-1)
@@ -641,7 +661,7 @@ class OSQPFilter:
         self._prob.update(q=-ud, l=l, u=self._u, Ax=self._csc_values(self._a_pattern, dense))
         res = self._prob.solve(raise_error=False)
         if res.info.status_val == self._solved and res.x is not None and np.all(np.isfinite(res.x)):
-            u = np.asarray(res.x, dtype=np.float64)
+            u = self._in_box(np.asarray(res.x, dtype=np.float64))
             return FilterResult(u, FilterStatus.INTERVENED, float(np.linalg.norm(u - ud)),
                                 float(np.min(a + bmat @ u)))
         # infeasible (or not solved): least-violating input
@@ -662,7 +682,7 @@ class OSQPFilter:
         self._prob2.update(q=q2, l=l2, u=self._u2, Ax=self._csc_values(self._a2_pattern, dense2))
         res2 = self._prob2.solve(raise_error=False)
         if res2.info.status_val == self._solved and np.all(np.isfinite(res2.x)):
-            u = np.asarray(res2.x[:n_u], dtype=np.float64)
+            u = self._in_box(np.asarray(res2.x[:n_u], dtype=np.float64))
             self.n_infeasible += 1
             return FilterResult(u, FilterStatus.INFEASIBLE, float(np.linalg.norm(u - ud)),
                                 float(np.min(a + bmat @ u)))

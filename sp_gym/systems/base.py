@@ -96,6 +96,8 @@ def check_float_array(name: str, value: Any, shape: tuple[int, ...], what: str) 
     ``name`` and ``what`` it should be otherwise (wrong type, wrong shape or not finite)."""
     _reject_text(name, value, what)
     try:
+        if np.asarray(value).dtype.kind in "USO":  # text (or objects) inside a sequence
+            raise TypeError
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         arr = None

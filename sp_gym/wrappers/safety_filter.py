@@ -221,6 +221,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         base: SlowFastEnv = self.env.unwrapped  # type: ignore[assignment]
         prev_feedback, prev_filter = base.feedback, base.action_filter
+        steps_before = base.n_steps_taken
         base.set_feedback(self._feedback)
         if self.rate == "step":
             base.set_action_filter(self._filter_held)
@@ -231,11 +232,13 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         finally:
             base.set_action_filter(prev_filter)
             base.set_feedback(prev_feedback)
+        if base.n_steps_taken == steps_before:
+            # an inner wrapper answered without stepping the base env (e.g. gymnasium's
+            # Autoreset resetting it): nothing was filtered, so no filter keys
+            return obs, reward, terminated, truncated, info
         if self.rate == "step":
             res = self._held
-            if res is None:  # the base env did not step (an inner wrapper intercepted it)
-                raise RuntimeError("CBFSafetyFilter(rate='step'): the base env's step was not "
-                                   "reached through the wrapped env")
+            assert res is not None, "the base env stepped without calling its action filter"
             status = res.status
             correction = res.correction
             evals, fallbacks = 1, int(res.status >= FilterStatus.INFEASIBLE)
