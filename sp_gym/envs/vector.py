@@ -4,8 +4,9 @@
 :class:`SlowFastVectorEnv` around the same system kernels and the same generated stepper as the
 single env (its batched entry point), so there is no second copy of the physics. ``eps`` may be
 a scalar or one value per env, so one vector env runs a whole ``eps`` sweep. Autoreset follows
-gymnasium's ``NEXT_STEP`` mode; ``info`` holds arrays with the single env's keys (and ``_key``
-masks, as gymnasium's vector envs do).
+gymnasium's ``NEXT_STEP`` mode by default, or ``SAME_STEP`` with ``autoreset_mode="same_step"``
+(what stable-baselines3 expects; see :class:`SlowFastVectorEnv`); ``info`` holds arrays with
+the single env's keys (and ``_key`` masks, as gymnasium's vector envs do).
 
 Held-input steps of a system with a lane-parallel stepper (the arm: ``hold_lane_module``) run
 through it instead: the same scheme and operations on the same physics kernels, with the loop
@@ -58,6 +59,15 @@ class SlowFastVectorEnv(VectorEnv):
         num_envs: number of envs.
         max_episode_steps: truncation horizon (from the registration by default).
         eps: a scalar or ``num_envs`` values (``None``: the env's default).
+        autoreset_mode: ``"next_step"`` (default; gymnasium's ``NEXT_STEP``: an env that ended
+            returns its final observation and is reset by the next :meth:`step`, whose action
+            for it is ignored) or ``"same_step"`` (an env that ended is reset within the same
+            :meth:`step`: the returned observation is the new episode's first, and ``info``
+            adds ``final_obs`` (the terminal observations) and ``reset_min_margin`` /
+            ``reset_min_margin_constraint`` (the new initial state's margin), each with its
+            ``_key`` mask = the envs that ended; the other ``info`` keys describe the step that
+            ended the episode, unlike gymnasium's ``SAME_STEP``, which moves them into
+            ``final_info``). Either mode also takes the :class:`gymnasium.vector.AutoresetMode`.
         workers: processes that step the batch (default 1: in this process). With ``k > 1``
             the envs are split into ``k`` contiguous slices stepped in parallel, the first by
             this process and the others by ``k - 1`` worker processes over shared memory
@@ -71,7 +81,17 @@ class SlowFastVectorEnv(VectorEnv):
 
     def __init__(self, env_cls: type[SlowFastEnv], num_envs: int = 1,
                  max_episode_steps: int | None = None, eps: Any = None, workers: int = 1,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
                  **kwargs: Any) -> None:
+        modes = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
+        mode = autoreset_mode if autoreset_mode in modes.values() else modes.get(
+            autoreset_mode if isinstance(autoreset_mode, str) else "")
+        if mode is None:
+            raise InvalidParameterError(
+                f"autoreset_mode must be one of {list(modes)} (or the AutoresetMode members "
+                f"NEXT_STEP, SAME_STEP), got {autoreset_mode!r}")
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
+        self._same_step = mode is AutoresetMode.SAME_STEP
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
@@ -217,12 +237,16 @@ class SlowFastVectorEnv(VectorEnv):
     # -- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states."""
+        """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states.
+
+        ``seed``: an integer (env ``i`` gets ``seed + i``) or one seed per env; a ``None`` entry
+        keeps that env's generator (as ``reset(seed=None)`` of a single env does)."""
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
             if len(seeds) != self.num_envs:
                 raise InvalidParameterError(f"need {self.num_envs} seeds, got {len(seeds)}")
-            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._rngs = [self._rngs[i] if s is None else seeding.np_random(s)[0]
+                          for i, s in enumerate(seeds)]
         options = dict(options or {})
         state = options.pop("state", None)
         if options:
@@ -338,8 +362,23 @@ class SlowFastVectorEnv(VectorEnv):
             info["V"][resetting] = np.nan
         for k in INFO_KEYS:
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
-        self._prev_done = terminated | truncated
-        return self.Y.astype(np.float32), rewards, terminated, truncated, info
+        done = terminated | truncated
+        if not self._same_step:
+            self._prev_done = done
+            return self.Y.astype(np.float32), rewards, terminated, truncated, info
+        obs = self.Y.astype(np.float32)
+        if done.any():  # SAME_STEP: reset the envs that ended now
+            info["final_obs"] = obs.copy()
+            for i in np.flatnonzero(done):
+                self._reset_one(i)
+            self._steps[done] = 0
+            rinfo = self._reset_info(done)
+            info["reset_min_margin"] = rinfo["min_margin"]
+            info["reset_min_margin_constraint"] = rinfo["min_margin_constraint"]
+            for k in ("final_obs", "reset_min_margin", "reset_min_margin_constraint"):
+                info[f"_{k}"] = done.copy()
+            obs[done] = self.Y[done].astype(np.float32)
+        return obs, rewards, terminated, truncated, info
 
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
