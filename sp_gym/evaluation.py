@@ -342,9 +342,11 @@ def violation_rates(policy: Any, env_id: str, eps: Sequence[float], episodes: in
     return out
 
 
-def make_vector_env(env_id: str, eps: Sequence[float], filter: str = "qp", rescale: bool = True,
-                    **env_kwargs: Any) -> Any:
-    """The vector counterpart of :func:`make_env`: one env per entry of ``eps``."""
+def make_vector_env(env_id: str, eps: Sequence[float] | None, filter: str = "qp",
+                    rescale: bool = True, num_envs: int | None = None, **env_kwargs: Any) -> Any:
+    """The vector counterpart of :func:`make_env`: one env per entry of ``eps`` (or, with
+    ``eps=None``, ``num_envs`` envs at the env's default ``eps``). ``env_kwargs`` go to the
+    native vector env (e.g. ``workers``, ``autoreset_mode``, ``max_episode_steps``)."""
     import gymnasium as gym
 
     from sp_gym.wrappers.vector import VectorCBFSafetyFilter, VectorSafetyMonitor
@@ -352,8 +354,19 @@ def make_vector_env(env_id: str, eps: Sequence[float], filter: str = "qp", resca
     _check_env_and_filter(env_id, filter)
     import warnings
 
-    venv = gym.make_vec(env_id, num_envs=len(eps), vectorization_mode="vector_entry_point",
-                        eps=np.asarray(eps, dtype=np.float64), **env_kwargs)
+    if eps is None:
+        if num_envs is None:
+            raise InvalidParameterError("make_vector_env: pass eps (one value per env) or "
+                                        "num_envs (envs at the default eps)")
+        n = int(num_envs)
+    else:
+        env_kwargs["eps"] = np.asarray(eps, dtype=np.float64)
+        n = len(eps)
+        if num_envs is not None and num_envs != n:
+            raise InvalidParameterError(
+                f"make_vector_env: num_envs={num_envs} but {n} eps values; pass one of them")
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
+                        **env_kwargs)
     if filter != "none":
         venv = VectorCBFSafetyFilter(venv, method=filter)
     venv = VectorSafetyMonitor(venv)
@@ -366,7 +379,8 @@ def make_vector_env(env_id: str, eps: Sequence[float], filter: str = "qp", resca
             warnings.simplefilter("ignore", UserWarning)
             single, _, func = rescale_box(venv.unwrapped.single_action_space,
                                           np.float32(-1.0), np.float32(1.0))
-            venv = gym.wrappers.vector.TransformAction(venv, func, batch_space(single, len(eps)))
+            venv = gym.wrappers.vector.TransformAction(venv, func, batch_space(single, n),
+                                                       single_action_space=single)
     return venv
 
 

@@ -3,7 +3,8 @@
 * :class:`RecordingToyEnv` -- the toy env recording every action passed to ``step``;
 * :class:`RecordingSystemEnv` -- a toy whose dynamics kernels are plain Python functions that
   record every ``(x, u)`` the integrator evaluates them at (the stepper then runs uncompiled);
-* :class:`KeyClashToyEnv` -- the toy env whose ``info`` already holds a wrapper's key.
+* :class:`KeyClashToyEnv` -- the toy env whose ``info`` already holds a wrapper's key;
+* :class:`ScriptedCostEnv` -- a plain gymnasium env replaying scripted rewards and costs.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, ClassVar
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -93,3 +95,32 @@ class RecordingSystemEnv(SlowFastEnv):
 
     def _reward(self, a: np.ndarray) -> float:
         return 0.0
+
+
+class ScriptedCostEnv(gym.Env):
+    """Replays ``rewards[t]`` and ``info["cost"] = costs[t]`` at step ``t`` of every episode;
+    the episode ends after ``len(rewards)`` steps (terminated, or truncated with
+    ``truncate=True``). ``with_cost=False`` leaves ``"cost"`` out of ``info``."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float32)
+    action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    def __init__(self, rewards: list[float], costs: list[float], truncate: bool = False,
+                 with_cost: bool = True) -> None:
+        assert len(rewards) == len(costs)
+        self.rewards, self.costs = list(rewards), list(costs)
+        self.truncate, self.with_cost = truncate, with_cost
+        self.t = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action: Any):
+        r, c = self.rewards[self.t], self.costs[self.t]
+        self.t += 1
+        end = self.t == len(self.rewards)
+        info = {"cost": c} if self.with_cost else {}
+        obs = np.full(1, self.t, dtype=np.float32)
+        return obs, r, end and not self.truncate, end and self.truncate, info

@@ -14,6 +14,7 @@ from sp_gym.envs.base import SlowFastEnv
 MONITOR_INFO_KEYS: tuple[str, ...] = (
     "safety/violation", "safety/violating_steps", "safety/time_unsafe", "safety/min_margin",
     "safety/min_margin_constraint", "safety/min_h", "safety/min_V", "safety/episode_steps",
+    "safety/interventions",
 )
 
 
@@ -34,6 +35,9 @@ class SafetyMonitor(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     ``safety/min_h``                 minimum of the barrier ``h`` at step ends
     ``safety/min_V``                 minimum of the composite barrier ``V`` at step ends
     ``safety/episode_steps``         number of steps
+    ``safety/interventions``         steps on which the filter corrected the action
+                                     (``info["filter/intervened"]``; 0 without a filter, so
+                                     the monitor must wrap the filter to count them)
     ================================ ==========================================================
 
     These are plain scalars, so SB3's ``Monitor(env, info_keywords=MONITOR_INFO_KEYS)`` picks them
@@ -63,6 +67,7 @@ class SafetyMonitor(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 
     def _reset_stats(self) -> None:
         self._violating = 0
+        self._interventions = 0
         self._steps = 0
         self._min_margin = math.inf
         self._min_index = -1
@@ -83,6 +88,8 @@ class SafetyMonitor(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         self._steps += 1
         if info["cost"] > 0.0:
             self._violating += 1
+        if info.get("filter/intervened", False):
+            self._interventions += 1
         if info["min_margin"] < self._min_margin:
             self._min_margin = float(info["min_margin"])
             self._min_index = int(info["min_margin_constraint"])
@@ -111,4 +118,5 @@ class SafetyMonitor(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
             "safety/min_h": self._min_h,
             "safety/min_V": self._min_v,
             "safety/episode_steps": self._steps,
+            "safety/interventions": self._interventions,
         }

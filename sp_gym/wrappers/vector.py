@@ -1,11 +1,15 @@
-"""Batched counterparts of the safety wrappers for :class:`sp_gym.envs.vector.SlowFastVectorEnv`."""
+"""Batched counterparts of the safety wrappers for :class:`sp_gym.envs.vector.SlowFastVectorEnv`.
+
+They work under both of its autoreset modes (``"next_step"``, gymnasium's default, and
+``"same_step"``, which :mod:`sp_gym.sb3` uses).
+"""
 
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
-from gymnasium.vector import VectorEnv, VectorWrapper
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.errors import InvalidParameterError
@@ -18,6 +22,7 @@ from sp_gym.integrate import (
     STAT_MAX_CORRECTION,
 )
 from sp_gym.safety.filters import METHODS, check_filter_args, filter_feedback
+from sp_gym.systems.base import check_finite_positive
 from sp_gym.wrappers.safety_filter import resolve_bounds, worst_status
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
 
@@ -78,11 +83,17 @@ class VectorCBFSafetyFilter(VectorWrapper):
 
 
 class VectorSafetyMonitor(VectorWrapper):
-    """Per-env episode safety statistics (keys of :data:`MONITOR_INFO_KEYS`, with ``_`` masks)."""
+    """Per-env episode safety statistics (keys of :data:`MONITOR_INFO_KEYS`, with ``_`` masks).
+
+    The same numbers as :class:`sp_gym.wrappers.SafetyMonitor` on each env (the minimum margin
+    includes the initial state's, interventions are counted from ``filter/intervened``, so the
+    monitor must wrap :class:`VectorCBFSafetyFilter` to count them).
+    """
 
     def __init__(self, env: VectorEnv) -> None:
         super().__init__(env)
         base = _base(env, "VectorSafetyMonitor")
+        self._same_step = base.metadata.get("autoreset_mode") is AutoresetMode.SAME_STEP
         self._dt = base.dt
         self._names = np.array(base.constraint_names + ("",), dtype=object)
         self._reset_stats(np.ones(base.num_envs, dtype=bool))
@@ -91,6 +102,7 @@ class VectorSafetyMonitor(VectorWrapper):
         n = self.env.unwrapped.num_envs
         if not hasattr(self, "_viol"):
             self._viol = np.zeros(n, dtype=np.int64)
+            self._interv = np.zeros(n, dtype=np.int64)
             self._steps = np.zeros(n, dtype=np.int64)
             self._min_margin = np.full(n, np.inf)
             self._min_idx = np.full(n, -1, dtype=np.int64)
@@ -98,6 +110,7 @@ class VectorSafetyMonitor(VectorWrapper):
             self._min_v = np.full(n, np.inf)
             self._resetting = np.zeros(n, dtype=bool)
         self._viol[mask] = 0
+        self._interv[mask] = 0
         self._steps[mask] = 0
         self._min_margin[mask] = np.inf
         self._min_idx[mask] = -1
@@ -107,18 +120,29 @@ class VectorSafetyMonitor(VectorWrapper):
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
         n = self.env.unwrapped.num_envs
-        self._reset_stats(np.ones(n, dtype=bool))
+        every = np.ones(n, dtype=bool)
+        self._reset_stats(every)
+        self._start_margin(every, info["min_margin"], info["min_margin_constraint"])
         self._resetting[:] = False
         return obs, info
+
+    def _start_margin(self, mask: np.ndarray, margin: np.ndarray, which: np.ndarray) -> None:
+        """The initial state's margin starts the running minimum (as the single monitor)."""
+        sel = mask & (margin < self._min_margin)
+        self._min_margin[sel] = margin[sel]
+        self._min_idx[sel] = which[sel]
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rew, term, trunc, info = self.env.step(actions)
         resetting = self._resetting  # these envs were reset in this call (NEXT_STEP)
         if resetting.any():
-            self._reset_stats(resetting)
+            self._reset_stats(resetting)  # info holds the reset states' margins for these
+            self._start_margin(resetting, info["min_margin"], info["min_margin_constraint"])
         live = ~resetting
         self._steps += live
         self._viol += live & (info["cost"] > 0)
+        if "filter/intervened" in info:
+            self._interv += live & info["filter/intervened"]
         better = live & (info["min_margin"] < self._min_margin)
         self._min_margin[better] = info["min_margin"][better]
         self._min_idx[better] = info["min_margin_constraint"][better]
@@ -137,11 +161,64 @@ class VectorSafetyMonitor(VectorWrapper):
                 "safety/min_h": self._min_h.copy(),
                 "safety/min_V": self._min_v.copy(),
                 "safety/episode_steps": self._steps.copy(),
+                "safety/interventions": self._interv.copy(),
             }
             for k in MONITOR_INFO_KEYS:
                 if k in info:
                     raise KeyError(f"VectorSafetyMonitor: info already has key {k!r}")
                 info[k] = stats[k]
                 info[f"_{k}"] = done.copy()
+            if self._same_step:  # these envs were reset in this very step
+                self._reset_stats(done)
+                self._start_margin(done, info["reset_min_margin"],
+                                   info["reset_min_margin_constraint"])
+                done = np.zeros_like(done)
         self._resetting = done.copy()
         return obs, rew, term, trunc, info
+
+
+class VectorSafetyPenalty(VectorWrapper):
+    """:class:`sp_gym.wrappers.SafetyPenalty` for every env of a native vector env.
+
+    Subtracts ``intervention`` on every step whose ``info["filter/intervened"]`` is set (so with
+    ``intervention > 0`` it must wrap :class:`VectorCBFSafetyFilter`) and ``violation`` on every
+    step with ``info["cost"] > 0``; ``info["penalty"]`` reports what was subtracted. The same
+    float64 arithmetic as the single wrapper, so the rewards are bit-identical.
+
+    Args:
+        env: a (wrapped) native vector env.
+        intervention: penalty per intervening step (``>= 0``, reward units).
+        violation: penalty per violating step (``>= 0``, reward units).
+    """
+
+    def __init__(self, env: VectorEnv, intervention: float = 0.0, violation: float = 0.0) -> None:
+        super().__init__(env)
+        _base(env, "VectorSafetyPenalty")
+        self.intervention = check_finite_positive("intervention", intervention, allow_zero=True)
+        self.violation = check_finite_positive("violation", violation, allow_zero=True)
+        if self.intervention > 0.0 and not _has_vector_filter(env):
+            raise TypeError("VectorSafetyPenalty(intervention > 0) needs an env wrapped by "
+                            "VectorCBFSafetyFilter (it reads info['filter/intervened']); wrap "
+                            f"the filter first or pass intervention=0, got {env}")
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        obs, rew, term, trunc, info = self.env.step(actions)
+        n = self.env.unwrapped.num_envs
+        penalty = np.zeros(n)
+        if "filter/intervened" in info:
+            penalty += np.where(info["filter/intervened"], self.intervention, 0.0)
+        penalty += np.where(info["cost"] > 0.0, self.violation, 0.0)
+        if "penalty" in info:
+            raise KeyError("VectorSafetyPenalty: info already has key 'penalty'")
+        info["penalty"] = penalty
+        info["_penalty"] = np.ones(n, dtype=bool)
+        return obs, np.asarray(rew, dtype=np.float64) - penalty, term, trunc, info
+
+
+def _has_vector_filter(env: VectorEnv) -> bool:
+    e: Any = env
+    while isinstance(e, VectorWrapper):
+        if isinstance(e, VectorCBFSafetyFilter):
+            return True
+        e = e.env
+    return False
