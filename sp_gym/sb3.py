@@ -1,0 +1,360 @@
+"""stable-baselines3 on the native vector envs: one compiled call per step for all envs.
+
+:func:`make_sb3_vec_env` builds the training stack of ``train/train.py`` on a native vector env
+(``SlowFastVectorEnv`` with ``autoreset_mode="same_step"`` -> [``VectorCBFSafetyFilter``] ->
+``VectorSafetyMonitor`` -> action rescaling to ``[-1, 1]`` -> [``VectorSafetyPenalty``]) and
+hands it to SB3 through :class:`SB3VecEnv`, an SB3 ``VecEnv`` with SB3's conventions:
+
+* autoreset in the same step: an env that ended returns the new episode's first observation,
+  its ``infos[i]`` holding ``terminal_observation`` and ``TimeLimit.truncated`` (truncated and
+  not terminated), as ``DummyVecEnv`` does;
+* ``infos`` a list of one dict per env with the single env's keys (Python scalars, arrays for
+  vectors), the ``safety/*`` keys of :data:`sp_gym.wrappers.MONITOR_INFO_KEYS` at episode ends,
+  and (``episode_stats=True``) SB3 ``Monitor``'s ``infos[i]["episode"] = {"r", "l", "t", ...}``
+  with those keys, optionally logged to a ``monitor.csv`` file;
+* ``seed``, ``reset``, ``get_attr`` / ``set_attr`` / ``env_method``, ``env_is_wrapped`` and
+  ``close`` (which stops the ``workers``).
+
+With the same seeds it produces the same transitions, bit for bit, as a ``DummyVecEnv`` of the
+single-env stack (``tests/test_sb3.py``). stable-baselines3 is imported only when the adapter
+is first used (it stays in the ``train`` extra): ``import sp_gym.sb3`` works without it.
+
+Example:
+    >>> from sp_gym.sb3 import make_sb3_vec_env
+    >>> venv = make_sb3_vec_env("sp_gym/Toy-v0", n_envs=2, filter="qp", seed=0)
+    >>> obs = venv.reset()
+    >>> obs.shape, venv.action_space.high.tolist()
+    ((2, 2), [1.0])
+    >>> venv.close()
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
+
+from sp_gym.envs.vector import SlowFastVectorEnv
+from sp_gym.errors import InvalidParameterError
+from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
+
+__all__ = ["SB3VecEnv", "make_sb3_vec_env", "split_infos"]  # noqa: F822 (module __getattr__)
+
+#: Keys of the native env's ``info`` that the adapter consumes itself (not copied per env).
+_INTERNAL_KEYS = frozenset({"final_obs", "reset_min_margin", "reset_min_margin_constraint"})
+
+
+def split_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
+    """A gymnasium vector ``info`` (arrays with ``_key`` masks) as one dict per env.
+
+    1-d arrays become Python scalars (``tolist``), rows of 2-d arrays stay arrays; a key with a
+    ``_key`` mask appears only in the envs the mask selects. Internal keys of the native env's
+    same-step autoreset (``final_obs``, ``reset_min_margin*``) are left out.
+    """
+    infos: list[dict[str, Any]] = [{} for _ in range(num_envs)]
+    for key, value in info.items():
+        if key.startswith("_") or key in _INTERNAL_KEYS:
+            continue
+        mask = info.get(f"_{key}")
+        if isinstance(value, np.ndarray) and value.ndim == 1:
+            values: Any = value.tolist()
+        elif isinstance(value, np.ndarray) or isinstance(value, (list, tuple)):
+            values = value
+        else:  # a scalar shared by every env
+            values = [value] * num_envs
+        if mask is None or bool(np.all(mask)):
+            for i in range(num_envs):
+                infos[i][key] = values[i]
+        else:
+            for i in np.flatnonzero(mask):
+                infos[i][key] = values[i]
+    return infos
+
+
+def _native(venv: VectorEnv) -> SlowFastVectorEnv:
+    base = venv.unwrapped
+    if not isinstance(base, SlowFastVectorEnv):
+        raise TypeError("SB3VecEnv needs an sp_gym native vector env (gym.make_vec(..., "
+                        "vectorization_mode='vector_entry_point', autoreset_mode='same_step')), "
+                        f"got {type(base).__name__}")
+    mode = base.metadata.get("autoreset_mode")
+    if mode is not AutoresetMode.SAME_STEP:
+        raise InvalidParameterError(
+            f"SB3VecEnv needs the native vector env's autoreset_mode='same_step' (SB3 resets an "
+            f"env within the step that ended it), got {mode!r}; build it with "
+            "gym.make_vec(..., autoreset_mode='same_step') or use make_sb3_vec_env")
+    return base
+
+
+def _chain(venv: VectorEnv) -> list[Any]:
+    """The wrappers of ``venv`` from the outermost in, then the base env."""
+    out: list[Any] = [venv]
+    while isinstance(out[-1], VectorWrapper):
+        out.append(out[-1].env)
+    return out
+
+
+@functools.cache
+def _sb3_class() -> type:
+    """Build :class:`SB3VecEnv` (a subclass of SB3's ``VecEnv``) on first use."""
+    try:
+        from stable_baselines3.common.monitor import Monitor, ResultsWriter
+        from stable_baselines3.common.vec_env import VecEnv
+    except ImportError as exc:  # pragma: no cover - SB3 is installed in the test env
+        raise ImportError("sp_gym.sb3 needs stable-baselines3: pip install 'sp_gym[train]'"
+                          ) from exc
+
+    class SB3VecEnv(VecEnv):  # type: ignore[misc,valid-type]
+        """An SB3 ``VecEnv`` over a (wrapped) native vector env in ``same_step`` autoreset mode.
+
+        Args:
+            venv: ``SlowFastVectorEnv(autoreset_mode="same_step")``, possibly wrapped by
+                gymnasium vector wrappers (those of :mod:`sp_gym.wrappers.vector`, action
+                rescaling).
+            episode_stats: add SB3 ``Monitor``'s ``infos[i]["episode"]`` at episode ends
+                (``r`` the sum of the rewards, rounded to 6 digits as ``Monitor``; ``l``;
+                ``t`` seconds since construction; and the ``info_keywords``), so that SB3 logs
+                ``rollout/ep_rew_mean`` without a ``VecMonitor``; ``env_is_wrapped(Monitor)``
+                then answers ``True`` (SB3's ``evaluate_policy`` reads these statistics).
+            monitor_file: also write every episode to this ``Monitor`` csv file (``.monitor.csv``
+                is appended as SB3's ``Monitor`` does); needs ``episode_stats``.
+            info_keywords: keys of ``info`` at episode end copied into ``episode`` and the csv.
+            override_existing: start ``monitor_file`` afresh (``False``: append to it).
+        """
+
+        def __init__(self, venv: VectorEnv, episode_stats: bool = True,
+                     monitor_file: str | None = None,
+                     info_keywords: tuple[str, ...] = MONITOR_INFO_KEYS,
+                     override_existing: bool = True) -> None:
+            self.venv = venv
+            self._base = _native(venv)
+            if monitor_file is not None and not episode_stats:
+                raise InvalidParameterError("SB3VecEnv: monitor_file needs episode_stats=True")
+            n = self._base.num_envs
+            super().__init__(n, venv.single_observation_space, venv.single_action_space)
+            self.episode_stats = bool(episode_stats)
+            self.info_keywords = tuple(info_keywords)
+            self._t_start = time.time()
+            self._writer = None
+            if monitor_file is not None:
+                self._writer = ResultsWriter(
+                    monitor_file, header={"t_start": self._t_start, "env_id": str(self._env_id())},
+                    extra_keys=self.info_keywords, override_existing=override_existing)
+            self._ep_ret = np.zeros(n)
+            self._ep_len = np.zeros(n, dtype=np.int64)
+            self._actions: np.ndarray | None = None
+            self._monitor_cls = Monitor
+
+        def _env_id(self) -> Any:
+            spec = getattr(self.venv, "spec", None)
+            return None if spec is None else spec.id
+
+        # -- the VecEnv API ----------------------------------------------------------------
+        def reset(self) -> np.ndarray:
+            """Reset every env (with the seeds of :meth:`seed`, once); returns observations."""
+            if any(self._options):
+                raise InvalidParameterError(
+                    "SB3VecEnv: per-env reset options are not supported (the native vector env "
+                    "resets all envs together); reset the gymnasium vector env with "
+                    "options={'state': Y} instead")
+            if any(s is not None for s in self._seeds):
+                obs, info = self.venv.reset(seed=list(self._seeds))
+            else:
+                obs, info = self.venv.reset()
+            self._reset_seeds()
+            self._reset_options()
+            self.reset_infos = split_infos(info, self.num_envs)
+            self._ep_ret[:] = 0.0
+            self._ep_len[:] = 0
+            return obs
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = actions
+
+        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            if self._actions is None:
+                raise RuntimeError("SB3VecEnv.step_wait without step_async")
+            obs, rew, term, trunc, info = self.venv.step(self._actions)
+            self._actions = None
+            rew64 = np.asarray(rew, dtype=np.float64)
+            term = np.asarray(term, dtype=bool)
+            trunc = np.asarray(trunc, dtype=bool)
+            dones = term | trunc
+            infos = split_infos(info, self.num_envs)
+            for i, tl in enumerate((trunc & ~term).tolist()):
+                infos[i]["TimeLimit.truncated"] = tl
+            self._ep_ret += rew64
+            self._ep_len += 1
+            if dones.any():
+                final = info["final_obs"]
+                for i in np.flatnonzero(dones):
+                    infos[i]["terminal_observation"] = final[i].copy()
+                    if self.episode_stats:
+                        self._end_episode(i, infos[i])
+                self._ep_ret[dones] = 0.0
+                self._ep_len[dones] = 0
+            return obs, rew64.astype(np.float32), dones, infos
+
+        def _end_episode(self, i: int, info: dict[str, Any]) -> None:
+            """SB3 ``Monitor``'s episode record (into ``info["episode"]`` and the csv)."""
+            if "episode" in info:
+                raise KeyError("SB3VecEnv: info already has key 'episode'")
+            ep: dict[str, Any] = {"r": round(float(self._ep_ret[i]), 6),
+                                  "l": int(self._ep_len[i]),
+                                  "t": round(time.time() - self._t_start, 6)}
+            for key in self.info_keywords:
+                ep[key] = info[key]
+            info["episode"] = ep
+            if self._writer is not None:
+                self._writer.write_row(ep)
+
+        def close(self) -> None:
+            """Close the vector env (stops its worker processes) and the monitor file."""
+            self.venv.close()
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+
+        def get_images(self) -> Sequence[np.ndarray | None]:
+            return [None] * self.num_envs  # the native vector envs do not render
+
+        def _indices(self, indices: Any) -> list[int]:
+            return list(self._get_indices(indices))
+
+        def _holder(self, name: str) -> Any:
+            """The outermost object of the wrapper chain that has attribute ``name``."""
+            for e in _chain(self.venv):
+                if name in vars(e) or hasattr(type(e), name):
+                    return e
+            raise AttributeError(
+                f"SB3VecEnv: no wrapper of {self.venv} nor the native vector env has an "
+                f"attribute {name!r}")
+
+        def _per_env(self, value: Any) -> bool:
+            return isinstance(value, np.ndarray) and value.ndim >= 1 and \
+                value.shape[0] == self.num_envs
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            """Attribute ``attr_name`` of the vector env stack, once per env of ``indices``.
+
+            A per-env array (first dimension ``num_envs``, e.g. ``eps``) gives each env its
+            entry; any other value is the same object for every env.
+            """
+            value = getattr(self._holder(attr_name), attr_name)
+            idx = self._indices(indices)
+            if self._per_env(value):
+                return [value[i] for i in idx]
+            return [value for _ in idx]
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            """Set ``attr_name``: the entries of ``indices`` of a per-env array, else the one
+            attribute shared by all envs (then ``indices`` must select every env). An
+            attribute nobody has is set on the outermost wrapper (as ``DummyVecEnv``)."""
+            idx = self._indices(indices)
+            try:
+                holder = self._holder(attr_name)
+            except AttributeError:
+                holder = self.venv
+            current = getattr(holder, attr_name, None)
+            if self._per_env(current):
+                current[idx] = value
+                return
+            if sorted(idx) != list(range(self.num_envs)):
+                raise InvalidParameterError(
+                    f"SB3VecEnv.set_attr({attr_name!r}): the attribute is shared by all envs of "
+                    f"the native vector env, so it cannot be set for envs {idx} only; pass "
+                    "indices=None")
+            setattr(holder, attr_name, value)
+
+        def env_method(self, method_name: str, *method_args: Any, indices: Any = None,
+                       **method_kwargs: Any) -> list[Any]:
+            """Call ``method_name`` once on the vector env stack (its methods act on the whole
+            batch, so ``indices`` must select every env); a per-env array result is split
+            per env, anything else is repeated."""
+            idx = self._indices(indices)
+            if sorted(idx) != list(range(self.num_envs)):
+                raise InvalidParameterError(
+                    f"SB3VecEnv.env_method({method_name!r}, indices={idx}): the native vector "
+                    "env's methods act on all envs together; pass indices=None")
+            result = getattr(self._holder(method_name), method_name)(*method_args,
+                                                                     **method_kwargs)
+            if self._per_env(result):
+                return [result[i] for i in idx]
+            return [result for _ in idx]
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            """Whether a vector wrapper of ``wrapper_class`` is in the stack; SB3's ``Monitor``
+            counts as present with ``episode_stats`` (the adapter records episodes as it)."""
+            idx = self._indices(indices)
+            hit = any(isinstance(e, wrapper_class) for e in _chain(self.venv))
+            if self.episode_stats and issubclass(self._monitor_cls, wrapper_class):
+                hit = True
+            return [hit for _ in idx]
+
+        @property
+        def unwrapped_vector_env(self) -> SlowFastVectorEnv:
+            """The native vector env at the bottom of the stack."""
+            return self._base
+
+    SB3VecEnv.__module__ = __name__
+    SB3VecEnv.__qualname__ = "SB3VecEnv"
+    return SB3VecEnv
+
+
+def __getattr__(name: str) -> Any:
+    if name == "SB3VecEnv":
+        return _sb3_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter: str = "qp",
+                     rescale: bool = True, intervention_penalty: float = 0.0,
+                     violation_penalty: float = 0.0, workers: int = 1,
+                     seed: int | Sequence[int | None] | None = None,
+                     episode_stats: bool = True, monitor_file: str | None = None,
+                     override_existing: bool = True, **env_kwargs: Any) -> Any:
+    """``train/train.py``'s training stack on one native vector env, as an SB3 ``VecEnv``.
+
+    The same wrappers, in the same order, as ``train.py``'s single-env stack
+    (:func:`sp_gym.evaluation.make_env` + ``SafetyPenalty`` + SB3 ``Monitor``): the native env
+    (``same_step`` autoreset) -> [``VectorCBFSafetyFilter(method=filter)``] ->
+    ``VectorSafetyMonitor`` -> [rescaling to ``[-1, 1]``] -> [``VectorSafetyPenalty``] ->
+    :class:`SB3VecEnv`.
+
+    Args:
+        env_id: a registered sp_gym id. n_envs: number of envs.
+        eps: one ``eps`` for every env (``None``: the env's default). Drawing ``eps`` per
+            episode (``RandomEps``) is not available on the native env.
+        filter: ``"none"`` or a CBF filter method (``"qp"``, ``"half_sontag"``, ``"softplus"``).
+        rescale: rescale actions to ``[-1, 1]``.
+        intervention_penalty, violation_penalty: :class:`~sp_gym.wrappers.VectorSafetyPenalty`
+            (left out when both are 0; the intervention penalty needs a filter).
+        workers: processes stepping the batch (see ``SlowFastVectorEnv``).
+        seed: seeds of a first reset (an integer: env ``i`` gets ``seed + i``; or one per env),
+            as ``env.reset(seed=...)`` of each single env before it goes into a
+            ``DummyVecEnv``. SB3's ``reset`` continues from there unless :meth:`seed` is called.
+        episode_stats, monitor_file, override_existing: see :class:`SB3VecEnv`.
+        **env_kwargs: keywords of the env (as ``gym.make``), e.g. ``max_episode_steps``.
+    """
+    from sp_gym.evaluation import make_vector_env
+    from sp_gym.wrappers.vector import VectorSafetyPenalty
+
+    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
+        raise InvalidParameterError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+    if "autoreset_mode" in env_kwargs:
+        raise InvalidParameterError("make_sb3_vec_env sets autoreset_mode='same_step' itself; "
+                                    "do not pass it")
+    venv = make_vector_env(env_id, None if eps is None else [float(eps)] * int(n_envs), filter,
+                           rescale, num_envs=int(n_envs), workers=workers,
+                           autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
+    if intervention_penalty or violation_penalty:
+        venv = VectorSafetyPenalty(venv, intervention=intervention_penalty,
+                                   violation=violation_penalty)
+    if seed is not None:
+        venv.reset(seed=seed if isinstance(seed, (int, np.integer)) else list(seed))
+    return _sb3_class()(venv, episode_stats=episode_stats, monitor_file=monitor_file,
+                        override_existing=override_existing)
