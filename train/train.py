@@ -21,6 +21,13 @@ says when; every evaluation is kept in ``evaluations.npz``, which ``--resume`` e
 ``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
 in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
 
+The training envs run on one native vector env (``--vec native``, the default: one compiled
+call steps every env, :mod:`sp_gym.sb3`; one ``monitor/native.monitor.csv`` for all envs) or
+as single envs in SB3's ``DummyVecEnv`` (``--vec dummy``: one ``monitor/<rank>.monitor.csv``
+per env). Both build the same wrappers and, with the same seeds, give the same transitions;
+``--eps-dist`` (a per-episode ``eps``) needs ``--vec dummy`` and is what it defaults to there.
+The evaluation env follows ``--vec`` too.
+
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
 (keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
 the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``
@@ -87,8 +94,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run already in --out (its models, checkpoints and logs are "
                         "deleted); without it (or --resume) a non-empty --out is refused")
+    p.add_argument("--vec", default=None, choices=VEC_MODES,
+                   help="native: one compiled vector env for all training envs (default; "
+                        "--eps-dist needs dummy, the default then); dummy: single envs in "
+                        "SB3's DummyVecEnv")
     p.add_argument("--no-progress-bar", action="store_true")
     return p
+
+
+#: ``--vec`` choices: sp_gym's native vector env (:mod:`sp_gym.sb3`) or SB3's DummyVecEnv.
+VEC_MODES = ("native", "dummy")
+
+
+def resolve_vec(args: argparse.Namespace) -> str:
+    """``--vec``, defaulting to ``native`` (``dummy`` with ``--eps-dist``, which draws ``eps``
+    per episode: the native vector env keeps one ``eps`` per env)."""
+    if args.vec is None:
+        return "dummy" if args.eps_dist else "native"
+    if args.vec == "native" and args.eps_dist:
+        raise InvalidParameterError(
+            f"--vec native does not support --eps-dist {args.eps_dist} (the native vector env "
+            "keeps one eps per env); use --vec dummy, or a fixed --eps")
+    return str(args.vec)
 
 
 #: Seed offset of the evaluation env (its episodes never coincide with training's or evaluate.py's).
@@ -97,12 +124,28 @@ EVAL_SEED_OFFSET = 500_000
 
 def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, training: bool = True) -> Any:
     """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``), or with
-    ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``)."""
+    ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``);
+    a native vector env (:func:`sp_gym.sb3.make_sb3_vec_env`) or a ``DummyVecEnv`` of single
+    envs by ``args.vec`` (the same wrappers and seeds either way)."""
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if args.filter != "none" else 0.0,
                "violation": float(hp.get("violation_penalty", 0.0))}
+    n_envs = int(hp.get("n_envs", 1)) if training else 1
+    if resolve_vec(args) == "native":
+        from sp_gym.sb3 import make_sb3_vec_env
+
+        kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
+        (out / "monitor").mkdir(parents=True, exist_ok=True)
+        return make_sb3_vec_env(
+            args.env, n_envs, eps=None if args.eps_dist else args.eps, filter=args.filter,
+            rescale=True, intervention_penalty=penalty["intervention"],
+            violation_penalty=penalty["violation"],
+            seed=[args.seed + 1000 * r + (0 if training else EVAL_SEED_OFFSET)
+                  for r in range(n_envs)],
+            monitor_file=str(out / "monitor" / "native") if training else None,
+            override_existing=not args.resume, **kwargs)
 
     def factory(rank: int) -> Any:
         def _make() -> Any:
@@ -226,10 +269,17 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         except Exception as exc:  # noqa: BLE001 (any error of the expression is the yaml's)
             raise InvalidParameterError(
                 f"policy_kwargs: cannot evaluate {hp['policy_kwargs']!r}: {exc}") from None
+    args.vec = resolve_vec(args)
     # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup)
     for kwargs in ({**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}, env_kwargs(hp)):
-        make_env(args.env, None if args.eps_dist else args.eps, args.filter, rescale=True,
-                 eps_dist=args.eps_dist, **kwargs).close()
+        if args.vec == "native":
+            from sp_gym.sb3 import make_sb3_vec_env
+
+            make_sb3_vec_env(args.env, 1, eps=args.eps, filter=args.filter,
+                             episode_stats=False, **kwargs).close()
+        else:
+            make_env(args.env, None if args.eps_dist else args.eps, args.filter, rescale=True,
+                     eps_dist=args.eps_dist, **kwargs).close()
     return hp
 
 
