@@ -232,9 +232,11 @@ def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Pa
     hp = tmp_path / "hp.yaml"
     hp.write_text(yaml.safe_dump({ARM: hp_set}))
     out = tmp_path / "run"
+    # --vec dummy: the single envs are inspected below (tests/test_sb3.py shows that the native
+    # envs get the same kwargs: their transitions are the same, bit for bit)
     rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "qp", "--eps", "0.005",
                                  "--timesteps", "100", "--seed", "0", "--out", str(out),
-                                 "--hyperparams", str(hp), *FAST])
+                                 "--hyperparams", str(hp), "--vec", "dummy", *FAST])
     assert rc == 0
     assert read_config(out)["hyperparams"] == hp_set
     for env in model.get_env().venv.envs:
@@ -250,7 +252,7 @@ def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Pa
     assert eval_env.envs[0].unwrapped.target_bonus == 0.5
     rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "none", "--eps", "0.005",
                                  "--timesteps", "100", "--seed", "0", "--out", str(tmp_path / "r2"),
-                                 "--hyperparams", str(hp), *FAST])
+                                 "--hyperparams", str(hp), "--vec", "dummy", *FAST])
     penalty = _find_wrapper(model.get_env().venv.envs[0], SafetyPenalty)
     assert rc == 0 and (penalty.intervention, penalty.violation) == (0.0, 3.0)
     # evaluation rebuilds the env with the run's env_kwargs (the reward it reports is the task's)

@@ -44,6 +44,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -269,17 +270,22 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         except Exception as exc:  # noqa: BLE001 (any error of the expression is the yaml's)
             raise InvalidParameterError(
                 f"policy_kwargs: cannot evaluate {hp['policy_kwargs']!r}: {exc}") from None
-    args.vec = resolve_vec(args)
-    # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup)
-    for kwargs in ({**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}, env_kwargs(hp)):
-        if args.vec == "native":
-            from sp_gym.sb3 import make_sb3_vec_env
+    vec = resolve_vec(args)
+    # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup);
+    # without gymnasium's RescaleAction warning about its float64 [-1, 1] bounds, which would
+    # otherwise come before a one-line error
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*precision lowered by casting to float32",
+                                category=UserWarning)
+        for kwargs in ({**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}, env_kwargs(hp)):
+            if vec == "native":
+                from sp_gym.sb3 import make_sb3_vec_env
 
-            make_sb3_vec_env(args.env, 1, eps=args.eps, filter=args.filter,
-                             episode_stats=False, **kwargs).close()
-        else:
-            make_env(args.env, None if args.eps_dist else args.eps, args.filter, rescale=True,
-                     eps_dist=args.eps_dist, **kwargs).close()
+                make_sb3_vec_env(args.env, 1, eps=args.eps, filter=args.filter,
+                                 episode_stats=False, **kwargs).close()
+            else:
+                make_env(args.env, None if args.eps_dist else args.eps, args.filter,
+                         rescale=True, eps_dist=args.eps_dist, **kwargs).close()
     return hp
 
 
@@ -372,7 +378,8 @@ def run(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     ckpt = prepare_run_dir(args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
-    config = {"args": vars(args), "hyperparams": hp,
+    # "vec": the vector env the run used (args.vec is None when --vec was not given)
+    config = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:]}
     venv = make_vec_env(args, hp, out)
     if hp.get("normalize"):
