@@ -12,6 +12,8 @@ MODULES = [
     "sp_gym.wrappers.safety_filter",
     "sp_gym.wrappers.safety_monitor",
     "sp_gym.wrappers.random_eps",
+    "sp_gym.wrappers.safe_rl",
+    "sp_gym.sb3",
 ]
 
 

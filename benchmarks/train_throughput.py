@@ -1,0 +1,120 @@
+"""Training throughput: SB3 PPO on Pendulum-v1 against train.py's PPO on the arm, in one run.
+
+    PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--large-n-envs 16]
+
+Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) for:
+
+1. SB3 PPO on ``Pendulum-v1`` (``make_vec_env``: single envs + ``Monitor`` in a
+   ``DummyVecEnv``, ``n_envs`` 4, ``n_steps`` 256, ``batch_size`` 256, 10 epochs, ``[64, 64]``);
+2. ``train/train.py`` on ``sp_gym/ArmMotor-v0`` through the ``qp`` filter with its own
+   hyperparameters (the same PPO ones, plus ``VecNormalize``, the safety penalty and its
+   callbacks and logging; no evaluation nor checkpoints) with ``--vec dummy``;
+3. the same with ``--vec native`` (the default), the same ``n_envs``;
+4. ``--vec native`` with ``--large-n-envs`` envs (the other hyperparameters unchanged);
+
+and the ratios: each arm run against Pendulum, and against ``--vec dummy``. All four run in
+this process, round robin ``--repeats`` times, and each reports its best (least disturbed) run,
+so the ratios share the machine's conditions (on a shared machine, other load only slows runs
+down).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "train"))
+
+from common import load_hyperparams  # noqa: E402
+
+import train as train_script  # noqa: E402
+
+ARM = "sp_gym/ArmMotor-v0"
+PPO_KW = {"n_steps": 256, "batch_size": 256, "n_epochs": 10,
+          "policy_kwargs": {"net_arch": [64, 64]}}
+
+
+def pendulum(timesteps: int, n_envs: int, seed: int) -> float:
+    """Steps/s of SB3 PPO on Pendulum-v1."""
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.env_util import make_vec_env
+
+    venv = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=seed)
+    model = sb3.PPO("MlpPolicy", venv, seed=seed, verbose=0, **PPO_KW)
+    t0 = time.perf_counter()
+    model.learn(timesteps)
+    return timesteps / (time.perf_counter() - t0)
+
+
+def arm(timesteps: int, vec: str, n_envs: int | None, seed: int, tmp: Path,
+        tag: str = "") -> float:
+    """Steps/s of ``train.py`` on the arm through ``qp`` (``model.learn``'s time, from the run's
+    config.json)."""
+    hp = load_hyperparams("ppo", ARM)
+    if n_envs is not None:
+        hp["n_envs"] = n_envs
+    name = f"{tag}{vec}_{hp['n_envs']}"
+    hp_file = tmp / f"{name}.yaml"
+    hp_file.write_text(yaml.safe_dump({ARM: hp}))
+    out = tmp / name
+    argv = ["--env", ARM, "--algo", "ppo", "--filter", "qp", "--eps", "0.005",
+            "--seed", str(seed), "--timesteps", str(timesteps), "--out", str(out),
+            "--hyperparams", str(hp_file), "--eval-freq", "0", "--checkpoint-freq", "0",
+            "--threads", "1", "--no-progress-bar", "--vec", vec]
+    with contextlib.redirect_stdout(io.StringIO()):
+        rc = train_script.main(argv)
+    if rc != 0:
+        raise SystemExit(f"train.py {' '.join(argv)} failed with exit status {rc}")
+    config = json.loads((out / "config.json").read_text())
+    return int(config["num_timesteps"]) / float(config["train_seconds"])
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--timesteps", type=int, default=20_480)
+    p.add_argument("--large-n-envs", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=2, help="round-robin runs of each (best)")
+    args = p.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    n_envs = int(load_hyperparams("ppo", ARM)["n_envs"])
+    with tempfile.TemporaryDirectory() as tmp:
+        # warm-up: load the compiled kernels (and import everything) outside the timings
+        arm(1024, "native", None, args.seed, Path(tmp), tag="warmup_")
+        runs = [("SB3 PPO Pendulum-v1 (DummyVecEnv)", n_envs,
+                 lambda r: pendulum(args.timesteps, n_envs, args.seed)),
+                ("train.py ArmMotor-v0 qp --vec dummy", n_envs,
+                 lambda r: arm(args.timesteps, "dummy", None, args.seed, Path(tmp), f"{r}_")),
+                ("train.py ArmMotor-v0 qp --vec native", n_envs,
+                 lambda r: arm(args.timesteps, "native", None, args.seed, Path(tmp), f"{r}_")),
+                ("train.py ArmMotor-v0 qp --vec native", args.large_n_envs,
+                 lambda r: arm(args.timesteps, "native", args.large_n_envs, args.seed, Path(tmp),
+                               f"{r}_"))]
+        best = [0.0] * len(runs)
+        for r in range(args.repeats):
+            for k, (_, _, run) in enumerate(runs):
+                best[k] = max(best[k], run(r))
+    rows = [(name, n, sps) for (name, n, _), sps in zip(runs, best, strict=True)]
+    pend, dummy = rows[0][2], rows[1][2]
+    print(f"PPO n_steps 256, batch 256, 10 epochs, [64, 64], torch 1 thread, "
+          f"{args.timesteps} steps each, best of {args.repeats}")
+    print(f"{'run':40s} {'n_envs':>6s} {'steps/s':>9s} {'vs Pendulum':>12s} {'vs dummy':>9s}")
+    for name, n, sps in rows:
+        print(f"{name:40s} {n:6d} {sps:9.0f} {sps / pend:11.2f}x {sps / dummy:8.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
