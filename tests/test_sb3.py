@@ -49,7 +49,10 @@ def train_args(vec: str, filter: str = "qp", env: str = ARM, seed: int = 3) -> a
 def train_hp(n_envs: int = 3, env: str = ARM) -> dict[str, Any]:
     hp = common.load_hyperparams("ppo", env)
     hp["n_envs"] = n_envs
-    hp["env_kwargs"] = {"max_episode_steps": HORIZON}
+    # env kwargs that change the reward and (training envs only) the initial states: the
+    # bit-for-bit comparison shows that they reach the native envs as the single ones
+    hp["env_kwargs"] = {"max_episode_steps": HORIZON, "target_bonus": 0.5, "bonus_width": 0.2}
+    hp["train_env_kwargs"] = {"init_noise": [0.3, 0.2]}
     return hp
 
 
@@ -321,8 +324,9 @@ def test_bad_arguments():
 
 def test_train_vec_default_and_eps_dist():
     assert train_script.resolve_vec(train_args("native")) == "native"
+    assert train_script.resolve_vec(train_args("dummy")) == "dummy"
     args = train_script.build_parser().parse_args(["--out", "x"])
-    assert train_script.resolve_vec(args) == "native"
+    assert args.vec is None and train_script.resolve_vec(args) == "native"
     args = train_script.build_parser().parse_args(["--out", "x", "--eps-dist",
                                                    "loguniform:1e-3:1e-2"])
     assert train_script.resolve_vec(args) == "dummy"
@@ -354,7 +358,8 @@ def test_train_native_and_dummy_train_the_same_model(tmp_path, capsys):
                                 "--timesteps", "128", "--eval-freq", "0", "--checkpoint-freq",
                                 "0", "--no-progress-bar", "--vec", vec])
         assert rc == 0, capsys.readouterr().err
-        assert json.loads((out / "config.json").read_text())["args"]["vec"] == vec
+        config = json.loads((out / "config.json").read_text())
+        assert config["vec"] == config["args"]["vec"] == vec
         monitors = sorted(p.name for p in (out / "monitor").glob("*.monitor.csv"))
         assert monitors == (["native.monitor.csv"] if vec == "native"
                             else ["0.monitor.csv", "1.monitor.csv"])
@@ -390,3 +395,17 @@ def test_module_imports_without_sb3():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert "ERR sp_gym.sb3 needs stable-baselines3: pip install 'sp_gym[train]'" in out.stdout
+
+
+def test_vector_penalty_needs_the_filter_for_interventions():
+    from sp_gym.wrappers import VectorSafetyPenalty
+
+    with pytest.raises(TypeError, match="VectorCBFSafetyFilter"):
+        make_sb3_vec_env(TOY, 2, filter="none", intervention_penalty=1.0)
+    with pytest.raises(InvalidParameterError, match="violation"):
+        VectorSafetyPenalty(gym.make_vec(TOY, num_envs=1, vectorization_mode="vector_entry_point"),
+                            violation=-1.0)
+    venv = make_sb3_vec_env(TOY, 2, filter="none", violation_penalty=2.0, seed=0)
+    venv.reset()
+    _, rew, _, infos = venv.step(np.ones((2, 1), dtype=np.float32))
+    assert all(info["penalty"] == 2.0 * info["cost"] for info in infos)
