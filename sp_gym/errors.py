@@ -26,3 +26,19 @@ class UnknownArgumentError(SPGymError, TypeError):
 
 class SolverError(SPGymError, RuntimeError):
     """A QP solver could not be set up (failures *during* a solve are reported, never raised)."""
+
+
+class WorkerError(SPGymError, RuntimeError):
+    """A worker process of a vector env with ``workers > 1`` failed or died (the workers are
+    then stopped: build a new vector env), or did not answer (:class:`WorkerTimeoutError`)."""
+
+
+class WorkerTimeoutError(WorkerError):
+    """A vector env's worker process did not answer within its timeout (``worker_timeout``,
+    ``SP_GYM_WORKER_TIMEOUT``); the env needs ``reset()``, which waits for the worker again."""
+
+
+class ResetNeededError(SPGymError, RuntimeError):
+    """``step`` was called on an env whose state is undefined (its last step was interrupted,
+    e.g. by ``KeyboardInterrupt`` or a worker timeout) before ``reset``."""
+

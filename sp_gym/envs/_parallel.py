@@ -23,7 +23,28 @@ scheduler on the parent's own core while the parent went on computing its slice,
 then shared one core for milliseconds: here the parent's slice ran at about 60% speed in up to
 half of all steps. Polling keeps each process on its core while steps follow each other closely
 (sweeps, evaluation, benchmarks) and costs at most the spin time of an otherwise idle core per
-step when they do not (e.g. a slow policy in between).
+step when they do not (e.g. a slow policy in between). Both sides poll through a ``select.poll``
+object made once per socket (about 1 us a poll; ``Connection.poll`` took about 8 us).
+
+**Timeout.** The parent waits at most ``SP_GYM_WORKER_TIMEOUT`` seconds (environment variable,
+or the vector env's ``worker_timeout`` argument; default 60, ``inf`` for no limit) for a
+worker's reply, counted from the end of the spin, so that a worker that stopped answering (e.g.
+``SIGSTOP``, a debugger, a starved core) cannot hang ``step()`` forever:
+:class:`~sp_gym.errors.WorkerTimeoutError` names the worker's pid and the ways out. A worker
+that died gives :class:`~sp_gym.errors.WorkerError` (its pid and exit code), and the workers are
+stopped.
+
+**Resynchronising.** Every message carries a sequence number that its reply echoes. An exchange
+cut short (``KeyboardInterrupt`` or any exception while the parent waits, or a timeout) leaves
+the stepper *dirty*: replies may still be on their way and workers may still write the shared
+arrays. The next :meth:`ProcessBatchStepper.step`, :meth:`~ProcessBatchStepper.bind` or an
+explicit :meth:`~ProcessBatchStepper.sync` (the vector env's ``reset`` calls it before it writes
+any state) first sends every worker a ``sync`` message and discards every reply older than its
+answer; a worker answers in order, so after that nothing is in flight and nothing writes the
+arrays. The state of the interrupted step itself is undefined, which is why the vector env
+refuses ``step`` until ``reset``. Only an interrupt that lands *inside* the read of a reply (a
+window of microseconds, against the milliseconds of the wait) can leave a message half read;
+then the byte stream cannot be trusted, the workers are stopped, and the env must be rebuilt.
 """
 
 from __future__ import annotations
@@ -31,6 +52,7 @@ from __future__ import annotations
 import ctypes
 import math
 import os
+import select
 import subprocess
 import sys
 import tempfile
@@ -44,9 +66,14 @@ from typing import Any
 
 import numpy as np
 
-from sp_gym.errors import InvalidParameterError
+from sp_gym.errors import (
+    InvalidParameterError,
+    WorkerError,
+    WorkerTimeoutError,
+)
 
 _START_TIMEOUT = 120.0  # seconds for a worker interpreter to start and connect
+_DEFAULT_TIMEOUT = 60.0  # seconds to wait for a worker's reply (SP_GYM_WORKER_TIMEOUT)
 
 
 def _spin_seconds() -> float:
@@ -63,12 +90,49 @@ def _spin_seconds() -> float:
     return value
 
 
-def _poll(conn: Connection, seconds: float) -> None:
-    """Poll ``conn`` for up to ``seconds`` (return early when a message is there)."""
+def check_timeout(value: Any, source: str = "worker_timeout") -> float:
+    """A reply timeout in seconds: a number > 0 (``inf``: wait for ever); ``source`` names the
+    setting in the error."""
+    try:
+        seconds = float(value)
+    except (TypeError, ValueError):
+        seconds = math.nan
+    if isinstance(value, bool) or not seconds > 0.0:  # NaN fails the comparison too
+        raise InvalidParameterError(
+            f"{source} must be a number of seconds > 0 (e.g. 60, or inf to wait for ever), "
+            f"got {value!r}")
+    return seconds
+
+
+def _timeout_seconds(value: float | None = None) -> float:
+    """The reply timeout: ``value`` if given, else ``SP_GYM_WORKER_TIMEOUT`` (default 60 s)."""
+    if value is not None:
+        return check_timeout(value)
+    raw = os.environ.get("SP_GYM_WORKER_TIMEOUT")
+    if raw is None:
+        return _DEFAULT_TIMEOUT
+    return check_timeout(raw, "the environment variable SP_GYM_WORKER_TIMEOUT")
+
+
+def _poller(conn: Connection) -> select.poll:
+    """A ``select.poll`` object watching ``conn`` for input (made once: a poll through it costs
+    about 1 us, ``Connection.poll`` builds a selector on every call and costs about 8 us)."""
+    poller = select.poll()
+    poller.register(conn.fileno(), select.POLLIN)
+    return poller
+
+
+def _ready(poller: select.poll, seconds: float) -> bool:
+    """Whether input arrives within ``seconds`` of polling without blocking (end of file, i.e.
+    a peer that has gone, counts as input: the read then raises)."""
+    if poller.poll(0):
+        return True
     if seconds > 0.0:
         end = time.perf_counter() + seconds
-        while not conn.poll(0) and time.perf_counter() < end:
-            pass
+        while time.perf_counter() < end:
+            if poller.poll(0):
+                return True
+    return False
 
 
 def _attach_untracked(name: str) -> SharedMemory:
@@ -104,38 +168,48 @@ def _run_calls(calls: list[tuple[Any, list[tuple[np.ndarray, bool]]]], lo: int, 
 
 
 def _worker(conn: Connection) -> None:  # pragma: no cover - runs in the child process
-    """Worker loop: ``("bind", [(ref, keys), ...], spec)``, ``("step", lo, hi)`` (replies with
-    its compute time), ``("close",)``."""
+    """Worker loop. Messages ``(kind, seq, *args)``: ``("bind", seq, [(ref, keys), ...], spec)``
+    and ``("sync", seq)`` (reply ``("ok", seq)``), ``("step", seq, lo, hi)`` (reply
+    ``("ok", seq, compute seconds)``), ``("close", seq)``; a failure replies
+    ``("error", seq, traceback)``. Replies echo ``seq`` so that the parent can tell a stale one
+    (of an exchange it gave up on) from the answer it waits for."""
     from sp_gym import _codegen
 
     blocks: list[SharedMemory] = []
     calls: list[tuple[Any, list[tuple[np.ndarray, bool]]]] = []
     spin = _spin_seconds()
+    poller = _poller(conn)
     while True:
         try:
-            _poll(conn, spin)
+            _ready(poller, spin)
             msg = conn.recv()
         except (EOFError, OSError):  # the parent has gone
             break
+        seq = msg[1]
         try:
             if msg[0] == "step":
-                _, lo, hi = msg
+                _, _, lo, hi = msg
                 t0 = time.perf_counter()
                 _run_calls(calls, lo, hi)
-                conn.send(("ok", time.perf_counter() - t0))
+                conn.send(("ok", seq, time.perf_counter() - t0))
+            elif msg[0] == "sync":
+                conn.send(("ok", seq))
             elif msg[0] == "bind":
-                _, refs, spec = msg
+                _, _, refs, spec = msg
                 calls = []
                 for shm in blocks:
                     shm.close()
                 blocks, arrays = _attach({k: v[:3] for k, v in spec.items()})
                 calls = [(_codegen.resolve(ref), [(arrays[k], spec[k][3]) for k in keys])
                          for ref, keys in refs]
-                conn.send(("ok",))
+                conn.send(("ok", seq))
             elif msg[0] == "close":
                 break
         except Exception:  # reported to the parent, which raises
-            conn.send(("error", traceback.format_exc()))
+            try:
+                conn.send(("error", seq, traceback.format_exc()))
+            except OSError:  # the parent has gone
+                break
     calls = []
     for shm in blocks:
         shm.close()
@@ -152,9 +226,11 @@ def _main() -> None:  # pragma: no cover - runs in the child process
 
 
 def _shutdown(procs: list[Any], conns: list[Connection], blocks: list[SharedMemory]) -> None:
+    """Ask every worker to exit (killed after 5 s: e.g. a stopped or busy one), close the
+    sockets and release the shared blocks. The finalizer of :class:`ProcessBatchStepper`."""
     for conn in conns:
         try:
-            conn.send(("close",))
+            conn.send(("close", -1))
         except (OSError, ValueError):
             pass
     for proc in procs:
@@ -226,15 +302,19 @@ class ProcessBatchStepper:
             ``multiprocessing``'s spawn, it never re-imports the caller's ``__main__`` (no
             ``if __name__ == "__main__"`` guard needed).
         num_envs: batch size; the envs are split into contiguous, near-equal slices.
+        timeout: seconds to wait for a worker's reply before :class:`WorkerTimeoutError`
+            (``None``: ``SP_GYM_WORKER_TIMEOUT``, default 60; ``inf``: no limit). Settable later
+            as the attribute ``timeout``.
 
     Use :meth:`array` to allocate the shared batch arrays, :meth:`bind` to hand the workers the
     kernels (each by its ``"module:qualname"``, e.g. in the kernel cache, with the same kernel
     compiled in this process) and the arrays they take, :meth:`step` to run one batched step,
     :meth:`close` to stop the workers and free the shared memory (also done when the object is
-    collected).
+    collected). After an interrupted exchange :meth:`sync` (run by the next step or bind, or
+    called directly) waits until no worker is busy any more (see the module docstring).
     """
 
-    def __init__(self, workers: int, num_envs: int) -> None:
+    def __init__(self, workers: int, num_envs: int, timeout: float | None = None) -> None:
         assert workers >= 2, "use the in-process stepper for a single worker"
         assert num_envs >= workers, "at least one env per worker"
         _sweep()
@@ -247,6 +327,14 @@ class ProcessBatchStepper:
         self._local: Any = None  # [(kernel, [(array, whole)])] of this process, set by bind
         self._arrays: dict[str, np.ndarray] = {}
         self._spin = _spin_seconds()  # checked here, so that a bad value fails in this process
+        #: seconds to wait for a worker's reply (after the spin) before WorkerTimeoutError
+        self.timeout = _timeout_seconds(timeout)
+        self._seq = 0  # sequence number of the last exchange (echoed by the replies)
+        #: an exchange was cut short: replies may be in flight, workers may still be stepping
+        self._dirty = False
+        self._reading = False  # inside the read of a reply (an interrupt there breaks the stream)
+        self._stopped: str | None = None  # why the workers were stopped, once they are
+        self._pollers: list[select.poll] = []
         self._conns: list[Connection] = []
         self._procs: list[subprocess.Popen[bytes]] = []
         self._blocks: dict[str, SharedMemory] = {}
@@ -273,9 +361,10 @@ class ProcessBatchStepper:
                     self._conns.append(listener.accept())
                 by_pid = {proc.pid: proc for proc in self._procs}
                 self._procs[:] = [by_pid[conn.recv()] for conn in self._conns]
+                self._pollers = [_poller(conn) for conn in self._conns]
             except (OSError, EOFError, KeyError) as exc:  # socket.timeout included
                 _shutdown(self._procs, self._conns, [])
-                raise RuntimeError(
+                raise WorkerError(
                     f"sp_gym vector-env workers did not start within {_START_TIMEOUT:.0f} s "
                     f"({exc!r}; exit codes {[p.poll() for p in self._procs]}); "
                     "check that `python -m sp_gym.envs._parallel` runs in this environment"
@@ -319,8 +408,11 @@ class ProcessBatchStepper:
         assert not missing, f"allocate {missing} with array() first"
         spec = {k: self._specs[k] for k in keys}
         refs = [(ref, tuple(ks)) for ref, _, ks in calls]
+        self._check_running()
+        if self._dirty:
+            self.sync()
         self._local = None
-        self._run("bind", [("bind", refs, spec)] * (self.workers - 1))
+        self._run("bind", [(refs, spec)] * (self.workers - 1))
         self._local = [(fn, [(self._arrays[k], self._specs[k][3]) for k in ks])
                        for _, fn, ks in calls]
 
@@ -358,9 +450,11 @@ class ProcessBatchStepper:
         do not depend on the split.
         """
         if self._local is None:
-            raise RuntimeError("sp_gym vector-env workers are stopped (closed, or after a failure); "
-                               "build a new vector env")
-        times = self._run("step", [("step", a, b) for a, b in self._slices[1:]], local=self._local)
+            self._check_running()
+            raise WorkerError("sp_gym vector-env workers have no kernels yet: call bind() first")
+        if self._dirty:
+            self.sync()
+        times = self._run("step", self._slices[1:], local=self._local)
         measured = [t / (b - a) for t, (a, b) in zip(times, self._slices)]
         if all(math.isfinite(c) and c > 0.0 for c in measured):
             # bounded against one-off outliers (e.g. a slice whose envs were all inactive)
@@ -372,22 +466,52 @@ class ProcessBatchStepper:
             self._balanced = True
             self._slices = self._split(self._cost)
 
-    def _run(self, what: str, messages: list[tuple[Any, ...]], local: Any = None) -> list[float]:
-        """Send one message to each worker process, run ``local`` (this process's slice) while
-        they work, and wait for every reply; raise on any failure. Returns the compute seconds
-        of this process's slice and of each worker's (``nan`` where a reply carries none).
+    @property
+    def stopped(self) -> bool:
+        """Whether the workers are stopped (closed, or after a failure): the stepper is done."""
+        return self._stopped is not None
 
-        After a failure the workers are stopped: the env that owns this stepper must be rebuilt.
-        Worker ``i`` (``1 <= i < workers``) steps slice ``i``; slice 0 is this process's.
+    def _check_running(self) -> None:
+        """Raise :class:`WorkerError` (saying why) if the workers are stopped."""
+        if self._stopped is not None:
+            raise WorkerError(f"sp_gym vector-env workers are stopped ({self._stopped}); "
+                              "build a new vector env")
+
+    def sync(self) -> None:
+        """Wait until every worker has answered everything sent to it, discarding the replies of
+        an exchange that was cut short (no-op unless one was): afterwards no worker is busy and
+        none writes the shared arrays. Raises like a step: :class:`WorkerTimeoutError` if a
+        worker still does not answer (the stepper stays dirty: call again), or
+        :class:`WorkerError` if one died (the workers are then stopped). Does nothing once the
+        workers are stopped (no worker is left to write the arrays)."""
+        if not self._dirty or self._stopped is not None:
+            return
+        self._run("sync", [()] * (self.workers - 1))
+
+    def _run(self, what: str, args: list[tuple[Any, ...]], local: Any = None) -> list[float]:
+        """Send ``(what, seq, *args[i])`` to worker ``i``, run ``local`` (this process's slice)
+        while they work, and wait for every reply (at most ``timeout`` seconds after the spin);
+        raise on any failure. Returns the compute seconds of this process's slice and of each
+        worker's (``nan`` where a reply carries none).
+
+        The stepper is dirty from the first send until the last reply is in, so an exception
+        that cuts the exchange short (an interrupt, a timeout) leaves it dirty for :meth:`sync`;
+        replies with an older ``seq`` than this exchange's are stale and skipped. After a
+        failure reply or a dead worker the workers are stopped: the env that owns this stepper
+        must be rebuilt. Worker ``i`` (``1 <= i < workers``) steps slice ``i``; slice 0 is this
+        process's.
         """
+        self._seq += 1
+        seq = self._seq
+        self._dirty = True
         errors = []
         sent = []
-        for i, (conn, msg) in enumerate(zip(self._conns, messages)):
+        for i, (conn, a) in enumerate(zip(self._conns, args)):
             try:
-                conn.send(msg)
+                conn.send((what, seq, *a))
                 sent.append(i)
             except (OSError, ValueError):
-                errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
+                errors.append(self._died(i))
         local_error: BaseException | None = None
         times = [math.nan] * self.workers
         if local is not None:
@@ -398,27 +522,86 @@ class ProcessBatchStepper:
                 times[0] = time.perf_counter() - t0
             except BaseException as exc:  # the replies are collected first, then it is re-raised
                 local_error = exc
-        for i in sent:
-            conn = self._conns[i]
-            try:
-                _poll(conn, self._spin)
-                reply = conn.recv()
-            except (EOFError, OSError):
-                errors.append(f"worker {i + 1} died (exit code {self._procs[i].poll()})")
-                continue
-            if reply[0] != "ok":
-                errors.append(f"worker {i + 1}:\n{reply[1]}")
-            elif len(reply) > 1:
-                times[i + 1] = float(reply[1])
+        deadline = math.nan  # set when a wait outlasts the spin
+        try:
+            for i in sent:
+                conn = self._conns[i]
+                while True:
+                    if not _ready(self._pollers[i], self._spin):
+                        if deadline != deadline:  # NaN: the first blocking wait of this exchange
+                            deadline = time.monotonic() + self.timeout
+                        if not self._wait(i, deadline):
+                            raise self._timed_out(i, what)
+                    self._reading = True
+                    try:
+                        reply = conn.recv()
+                    except (EOFError, OSError):
+                        reply = None
+                    self._reading = False
+                    if reply is None or reply[1] == seq:
+                        break
+                    # else a stale reply (of an exchange cut short before): skip it
+                if reply is None:
+                    errors.append(self._died(i))
+                elif reply[0] != "ok":
+                    errors.append(f"worker {i + 1} (pid {self._procs[i].pid}):\n{reply[2]}")
+                elif len(reply) > 2:
+                    times[i + 1] = float(reply[2])
+        except BaseException:
+            if self._reading:  # part of a reply may have been read: the stream is lost
+                self._reading = False
+                self._stop("an interrupt landed while a reply was being read, so the message "
+                           "stream to the workers could not be trusted any more")
+            raise
+        self._dirty = False
         if local_error is not None:
             raise local_error
         if errors:
-            self.close()
-            raise RuntimeError(f"sp_gym vector-env worker failed during {what}: " + "\n".join(errors))
+            self._stop(f"a worker failed during {what}")
+            raise WorkerError(f"sp_gym vector-env worker failed during {what}: "
+                              + "\n".join(errors))
         return times
+
+    def _wait(self, i: int, deadline: float) -> bool:
+        """Block until worker ``i``'s reply (or its end of file) is there or ``deadline``
+        (``time.monotonic``) has passed; whether it is there."""
+        if math.isinf(deadline):
+            return bool(self._pollers[i].poll())
+        remaining = deadline - time.monotonic()
+        return remaining > 0.0 and bool(self._pollers[i].poll(math.ceil(remaining * 1e3)))
+
+    def _died(self, i: int) -> str:
+        """The error line of worker ``i``, which has gone (its socket closed)."""
+        proc = self._procs[i]
+        try:
+            code = proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        return (f"worker {i + 1} (pid {proc.pid}) died (exit code {code}"
+                + (f", signal {-code}" if code is not None and code < 0 else "") + ")")
+
+    def _timed_out(self, i: int, what: str) -> WorkerTimeoutError:
+        """The error for worker ``i`` not answering within ``timeout``."""
+        pid = self._procs[i].pid
+        return WorkerTimeoutError(
+            f"sp_gym vector-env worker {i + 1} (pid {pid}) did not answer within "
+            f"{self.timeout:g} s during {what}: it is stopped (e.g. SIGSTOP, a debugger) or "
+            f"starved of CPU. The envs' states are now undefined: call reset() (it waits for the "
+            f"worker again, up to the same timeout; `kill -CONT {pid}` resumes a stopped one), "
+            "or close() the env and build a new one. To wait longer pass worker_timeout=... "
+            "(seconds, inf for no limit) to the vector env or set SP_GYM_WORKER_TIMEOUT.")
+
+    def _stop(self, why: str) -> None:
+        """Stop the workers for good, remembering ``why`` for later calls' errors."""
+        if self._stopped is None:
+            self._stopped = why
+        self.close()
 
     def close(self) -> None:
         """Stop the workers and free the shared memory (idempotent)."""
+        if self._stopped is None:
+            self._stopped = "closed"
+        self._dirty = False
         self._local = None  # drop this object's own views first, so the blocks can be unmapped
         self._arrays.clear()
         self._finalizer()

@@ -13,12 +13,18 @@ across envs innermost so that the compiler vectorises it; results are bit-identi
 generic stepper (``tests/test_arm_lanes.py``) and it is 3-4x cheaper per env. Envs outside its
 domain are handed back to the generic stepper in the same step. ``use_lanes = False`` turns it
 off.
+
+With ``workers > 1`` an interrupted step (``KeyboardInterrupt``, any exception while the workers
+step, a worker timeout) leaves the envs' states undefined: ``step`` then raises
+:class:`~sp_gym.errors.ResetNeededError` until ``reset``, which first resynchronises the worker
+processes, so that the results after it equal the one-process env's bit for bit (see
+:mod:`sp_gym.envs._parallel`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NoReturn
 
 import gymnasium as gym
 import numpy as np
@@ -28,9 +34,14 @@ from gymnasium.vector.utils import batch_space
 
 from sp_gym import _codegen
 from sp_gym._jit import is_compiled
-from sp_gym.envs._parallel import ProcessBatchStepper
+from sp_gym.envs._parallel import ProcessBatchStepper, check_timeout
 from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
-from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
+from sp_gym.errors import (
+    InvalidActionError,
+    InvalidParameterError,
+    ResetNeededError,
+    UnknownArgumentError,
+)
 from sp_gym.integrate import (
     ADAPT_H_LAST,
     HOLD,
@@ -64,6 +75,10 @@ class SlowFastVectorEnv(VectorEnv):
             (:mod:`sp_gym.envs._parallel`), with identical results; the kernels themselves stay
             single-threaded. One per core is the sensible maximum. Call :meth:`close` to stop
             the workers.
+        worker_timeout: with ``workers > 1``, seconds to wait for a worker's reply before
+            :class:`~sp_gym.errors.WorkerTimeoutError` (default: the environment variable
+            ``SP_GYM_WORKER_TIMEOUT``, else 60; ``math.inf``: no limit), so that a stopped or
+            hung worker cannot hang ``step`` for ever. Ignored (but checked) with one worker.
         **kwargs: the single env's keyword arguments (validated by it).
     """
 
@@ -71,11 +86,13 @@ class SlowFastVectorEnv(VectorEnv):
 
     def __init__(self, env_cls: type[SlowFastEnv], num_envs: int = 1,
                  max_episode_steps: int | None = None, eps: Any = None, workers: int = 1,
-                 **kwargs: Any) -> None:
+                 worker_timeout: float | None = None, **kwargs: Any) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise InvalidParameterError(f"workers must be an integer >= 1, got {workers!r}")
+        if worker_timeout is not None:
+            worker_timeout = check_timeout(worker_timeout)
         if workers > num_envs:
             raise InvalidParameterError(
                 f"workers={workers} exceeds num_envs={num_envs}; use at most one worker per env")
@@ -110,8 +127,10 @@ class SlowFastVectorEnv(VectorEnv):
         self.workers = int(workers)
         self._pool: ProcessBatchStepper | None = None
         self._pool_bound = False
+        #: why the envs' states are undefined (an interrupted pooled step) until reset, or None
+        self._needs_reset: str | None = None
         if self.workers > 1:
-            self._pool = ProcessBatchStepper(self.workers, self.num_envs)
+            self._pool = ProcessBatchStepper(self.workers, self.num_envs, timeout=worker_timeout)
             self.Y = self._pool.array("Y", (self.num_envs, n_y))
             self._A = self._pool.array("A", (self.num_envs, self.system.n_u))
             self._active = self._pool.array("active", (self.num_envs,), np.bool_)
@@ -217,7 +236,13 @@ class SlowFastVectorEnv(VectorEnv):
     # -- gymnasium API ---------------------------------------------------------------------------
     def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states."""
+        """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states.
+
+        With ``workers > 1`` this first waits until no worker is still busy with an interrupted
+        step (:meth:`ProcessBatchStepper.sync`), so that none writes a state after it.
+        """
+        if self._pool is not None:
+            self._pool.sync()
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
             if len(seeds) != self.num_envs:
@@ -240,6 +265,7 @@ class SlowFastVectorEnv(VectorEnv):
         self.CTX[:, ADAPT_H_LAST] = 0.0
         self._steps[:] = 0
         self._prev_done[:] = False
+        self._needs_reset = None
         info = self._reset_info(np.ones(self.num_envs, dtype=bool))
         for k in list(info):
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
@@ -261,6 +287,8 @@ class SlowFastVectorEnv(VectorEnv):
                 "cost": cost, "h": hs}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._needs_reset is not None:
+            self._refuse_step()
         A = np.asarray(actions, dtype=np.float64)
         shape = (self.num_envs, self.system.n_u)
         if A.shape != shape:
@@ -281,7 +309,12 @@ class SlowFastVectorEnv(VectorEnv):
             assert self._pool is not None
             self._A[:] = A
             self._active[:] = active
-            self._pool.step()
+            try:
+                self._pool.step()
+            except BaseException as exc:  # the step is half done: undefined until reset
+                if not self._pool.stopped:  # (a stopped pool says so itself, for good)
+                    self._needs_reset = f"{type(exc).__name__} while the workers stepped"
+                raise
         elif self._lanes is not None:
             kernel, lane_ok, fallback = self._lanes
             kernel(self.Y, A, self.CTX, active, self._out, lane_ok, fallback)
@@ -340,6 +373,12 @@ class SlowFastVectorEnv(VectorEnv):
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
         self._prev_done = terminated | truncated
         return self.Y.astype(np.float32), rewards, terminated, truncated, info
+
+    def _refuse_step(self) -> NoReturn:
+        """Raise :class:`ResetNeededError`: the last step was interrupted."""
+        raise ResetNeededError(
+            f"SlowFastVectorEnv.step after an interrupted step ({self._needs_reset}): the envs' "
+            "states are undefined; call reset() first (it resynchronises the worker processes)")
 
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
