@@ -42,3 +42,7 @@ class ResetNeededError(SPGymError, RuntimeError):
     """``step`` was called on an env whose state is undefined (its last step was interrupted,
     e.g. by ``KeyboardInterrupt`` or a worker timeout) before ``reset``."""
 
+
+class NotCopyableError(SPGymError, TypeError):
+    """An object that owns processes or shared memory (a vector env with ``workers > 1``) was
+    copied or pickled; build a new one with the same arguments instead."""

@@ -1,8 +1,10 @@
-"""Faults of the pooled vector envs (``workers=k``): interrupted steps, stopped and dead workers.
+"""Faults of the pooled vector envs (``workers=k``): interrupted steps, stopped and dead workers,
+copying.
 
 An interrupted step must not desynchronise the parent from its workers: the env refuses ``step``
 until ``reset``, and after ``reset`` every result equals the one-process env's bit for bit. A
 worker that stops answering or dies gives a clear error within bounded time instead of a hang.
+A pooled env refuses ``copy``/``deepcopy``/``pickle`` and stays intact.
 
 Every test that could hang on a broken implementation runs under :func:`_guard` (a ``SIGALRM``
 that fails the test), and every stopped worker is continued again (:func:`_stopped`).
@@ -11,8 +13,10 @@ that fails the test), and every stopped worker is continued again (:func:`_stopp
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
+import pickle
 import signal
 import threading
 import time
@@ -25,11 +29,13 @@ import pytest
 
 from sp_gym.errors import (
     InvalidParameterError,
+    NotCopyableError,
     ResetNeededError,
     SPGymError,
     WorkerError,
     WorkerTimeoutError,
 )
+from sp_gym.wrappers import VectorSafetyMonitor
 
 ARM, TOY = "sp_gym/ArmMotor-v0", "sp_gym/Toy-v0"
 N = 4
@@ -277,7 +283,6 @@ def test_a_worker_dying_mid_step_is_a_clear_error_not_a_hang():
     finally:
         venv.close()
 
-
 class _RecvInterrupted:
     """A worker connection whose next ``recv`` is interrupted after it began to read (what a
     Ctrl-C landing between the reads of a reply's header and body does)."""
@@ -311,3 +316,46 @@ def test_an_interrupt_inside_the_read_of_a_reply_stops_the_workers_with_a_clear_
             venv.step(np.zeros((N, 1)))
     finally:
         venv.close()
+
+
+# -- item 7: copying a pooled env --------------------------------------------------------------
+
+def _shm_names(venv: Any) -> list[str]:
+    return [shm.name.lstrip("/") for shm in venv.unwrapped._pool._live_blocks]
+
+
+@pytest.mark.parametrize("how", [copy.deepcopy, copy.copy, pickle.dumps])
+def test_copying_a_pooled_env_is_refused_and_leaves_it_intact(how):
+    venv = make_vec(ARM, N, workers=2, **KW)
+    pool = venv.unwrapped._pool
+    procs = list(pool._procs)
+    names = _shm_names(venv)
+    try:
+        assert set(names) <= set(os.listdir("/dev/shm"))
+        _warm(venv)
+        # (a shallow copy of a wrapper only shares the env: nothing to refuse there)
+        wrapped = [] if how is copy.copy else [VectorSafetyMonitor(venv)]
+        for obj in (venv, venv.unwrapped, *wrapped, pool):
+            with pytest.raises(NotCopyableError, match="cannot be copied or pickled") as info:
+                how(obj)
+            assert isinstance(info.value, TypeError)
+        msg = str(info.value)
+        assert "build a new vector env with the same arguments" in msg
+        with pytest.raises(TypeError, match=r"workers=2 .*Build a new env with the same"):
+            how(venv)
+        assert all(p.poll() is None for p in procs)  # the workers still run
+        assert_matches_one_process(venv, ARM, **KW)
+    finally:
+        venv.close()
+    assert all(p.poll() is not None for p in procs)
+    leaked = set(names) & set(os.listdir("/dev/shm"))
+    assert not leaked, f"shared memory left after close: {sorted(leaked)}"
+
+
+def test_a_closed_pooled_env_copies_as_a_one_process_env():
+    venv = make_vec(TOY, N, workers=2, **TOY_KW)
+    venv.reset(seed=0)
+    venv.close()
+    twin = copy.deepcopy(venv)
+    A = np.linspace(-1.0, 1.0, N)[:, None]
+    np.testing.assert_array_equal(venv.step(A)[0], twin.step(A)[0])

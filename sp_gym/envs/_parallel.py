@@ -45,6 +45,10 @@ arrays. The state of the interrupted step itself is undefined, which is why the 
 refuses ``step`` until ``reset``. Only an interrupt that lands *inside* the read of a reply (a
 window of microseconds, against the milliseconds of the wait) can leave a message half read;
 then the byte stream cannot be trusted, the workers are stopped, and the env must be rebuilt.
+
+A stepper cannot be copied or pickled (:class:`~sp_gym.errors.NotCopyableError`): its sockets,
+processes and shared memory belong to one object, and a copy closing them would break the
+original.
 """
 
 from __future__ import annotations
@@ -68,6 +72,7 @@ import numpy as np
 
 from sp_gym.errors import (
     InvalidParameterError,
+    NotCopyableError,
     WorkerError,
     WorkerTimeoutError,
 )
@@ -596,6 +601,15 @@ class ProcessBatchStepper:
         if self._stopped is None:
             self._stopped = why
         self.close()
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        """Refuse copying and pickling (``copy``, ``deepcopy``, ``pickle`` all come here): a
+        copy would share this stepper's sockets, processes and shared memory, and closing it
+        (or its collection) would break the original."""
+        raise NotCopyableError(
+            "a ProcessBatchStepper (the worker processes of a vector env with workers > 1) "
+            "cannot be copied or pickled: its processes, sockets and shared memory belong to "
+            "one object; build a new vector env with the same arguments instead")
 
     def close(self) -> None:
         """Stop the workers and free the shared memory (idempotent)."""

@@ -18,7 +18,8 @@ With ``workers > 1`` an interrupted step (``KeyboardInterrupt``, any exception w
 step, a worker timeout) leaves the envs' states undefined: ``step`` then raises
 :class:`~sp_gym.errors.ResetNeededError` until ``reset``, which first resynchronises the worker
 processes, so that the results after it equal the one-process env's bit for bit (see
-:mod:`sp_gym.envs._parallel`).
+:mod:`sp_gym.envs._parallel`). Such an env cannot be copied or pickled
+(:class:`~sp_gym.errors.NotCopyableError`); build a new one with the same arguments.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
 from sp_gym.errors import (
     InvalidActionError,
     InvalidParameterError,
+    NotCopyableError,
     ResetNeededError,
     UnknownArgumentError,
 )
@@ -379,6 +381,19 @@ class SlowFastVectorEnv(VectorEnv):
         raise ResetNeededError(
             f"SlowFastVectorEnv.step after an interrupted step ({self._needs_reset}): the envs' "
             "states are undefined; call reset() first (it resynchronises the worker processes)")
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        """Refuse ``copy``, ``deepcopy`` and ``pickle`` while worker processes run; else as any
+        object. A copy would share (and, failing or collected, close) the original's sockets
+        and shared memory."""
+        if self._pool is not None:
+            raise NotCopyableError(
+                f"a SlowFastVectorEnv with workers={self.workers} cannot be copied or pickled: "
+                "its worker processes, sockets and shared memory belong to this object. Build a "
+                "new env with the same arguments (e.g. gym.make_vec(id, num_envs=..., "
+                f"vectorization_mode='vector_entry_point', workers={self.workers}, ...)), or "
+                "close() this one first to copy it as a one-process env")
+        return super().__reduce_ex__(protocol)
 
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
