@@ -205,6 +205,31 @@ def test_stale_replies_are_discarded_by_their_sequence_number():
         venv.close()
 
 
+def test_an_interrupt_in_this_processs_own_slice_is_raised_at_once():
+    # the parent's slice (its first kernel) is interrupted while the worker is stopped: the
+    # interrupt must come through now, not after waiting for the worker's reply
+    venv = make_vec(ARM, N, workers=2, **KW)
+    pool = venv.unwrapped._pool
+    local = pool._local
+
+    def interrupted(*arrays: np.ndarray) -> None:
+        raise KeyboardInterrupt
+
+    try:
+        _warm(venv)
+        pool._local = [(interrupted, [])] + local
+        try:
+            with _stopped(_worker_pid(venv)), _guard(20.0), pytest.raises(KeyboardInterrupt):
+                venv.step(_actions(venv)[0])
+        finally:
+            pool._local = local
+        with pytest.raises(ResetNeededError, match="KeyboardInterrupt"):
+            venv.step(_actions(venv)[0])
+        assert_matches_one_process(venv, ARM, **KW)
+    finally:
+        venv.close()
+
+
 # -- item 1: a worker that stops answering, or dies --------------------------------------------
 
 def test_a_stopped_worker_times_out_with_a_clear_error_then_reset_recovers(monkeypatch):

@@ -500,7 +500,8 @@ class ProcessBatchStepper:
         worker's (``nan`` where a reply carries none).
 
         The stepper is dirty from the first send until the last reply is in, so an exception
-        that cuts the exchange short (an interrupt, a timeout) leaves it dirty for :meth:`sync`;
+        that cuts the exchange short (an interrupt, a timeout, a failure of this process's own
+        slice, raised at once instead of after the replies) leaves it dirty for :meth:`sync`;
         replies with an older ``seq`` than this exchange's are stale and skipped. After a
         failure reply or a dead worker the workers are stopped: the env that owns this stepper
         must be rebuilt. Worker ``i`` (``1 <= i < workers``) steps slice ``i``; slice 0 is this
@@ -517,16 +518,12 @@ class ProcessBatchStepper:
                 sent.append(i)
             except (OSError, ValueError):
                 errors.append(self._died(i))
-        local_error: BaseException | None = None
         times = [math.nan] * self.workers
-        if local is not None:
+        if local is not None:  # an exception here leaves the replies to sync() (still dirty)
             lo, hi = self._slices[0]
-            try:
-                t0 = time.perf_counter()
-                _run_calls(local, lo, hi)
-                times[0] = time.perf_counter() - t0
-            except BaseException as exc:  # the replies are collected first, then it is re-raised
-                local_error = exc
+            t0 = time.perf_counter()
+            _run_calls(local, lo, hi)
+            times[0] = time.perf_counter() - t0
         deadline = math.nan  # set when a wait outlasts the spin
         try:
             for i in sent:
@@ -559,8 +556,6 @@ class ProcessBatchStepper:
                            "stream to the workers could not be trusted any more")
             raise
         self._dirty = False
-        if local_error is not None:
-            raise local_error
         if errors:
             self._stop(f"a worker failed during {what}")
             raise WorkerError(f"sp_gym vector-env worker failed during {what}: "
