@@ -35,9 +35,9 @@ that died gives :class:`~sp_gym.errors.WorkerError` (its pid and exit code), and
 stopped.
 
 **Resynchronising.** Every message carries a sequence number that its reply echoes. An exchange
-cut short (``KeyboardInterrupt`` or any exception while the parent waits, or a timeout) leaves
-the stepper *dirty*: replies may still be on their way and workers may still write the shared
-arrays. The next :meth:`ProcessBatchStepper.step`, :meth:`~ProcessBatchStepper.bind` or an
+cut short (``KeyboardInterrupt`` or any exception while the parent waits or steps its own slice,
+raised at once, or a timeout) leaves the stepper *dirty*: replies may still be on their way
+and workers may still write the shared arrays. The next :meth:`ProcessBatchStepper.step`, :meth:`~ProcessBatchStepper.bind` or an
 explicit :meth:`~ProcessBatchStepper.sync` (the vector env's ``reset`` calls it before it writes
 any state) first sends every worker a ``sync`` message and discards every reply older than its
 answer; a worker answers in order, so after that nothing is in flight and nothing writes the
