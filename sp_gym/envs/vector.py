@@ -14,12 +14,19 @@ across envs innermost so that the compiler vectorises it; results are bit-identi
 generic stepper (``tests/test_arm_lanes.py``) and it is 3-4x cheaper per env. Envs outside its
 domain are handed back to the generic stepper in the same step. ``use_lanes = False`` turns it
 off.
+
+With ``workers > 1`` an interrupted step (``KeyboardInterrupt``, any exception while the workers
+step, a worker timeout) leaves the envs' states undefined: ``step`` then raises
+:class:`~sp_gym.errors.ResetNeededError` until ``reset``, which first resynchronises the worker
+processes, so that the results after it equal the one-process env's bit for bit (see
+:mod:`sp_gym.envs._parallel`). Such an env cannot be copied or pickled
+(:class:`~sp_gym.errors.NotCopyableError`); build a new one with the same arguments.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NoReturn
 
 import gymnasium as gym
 import numpy as np
@@ -29,9 +36,15 @@ from gymnasium.vector.utils import batch_space
 
 from sp_gym import _codegen
 from sp_gym._jit import is_compiled
-from sp_gym.envs._parallel import ProcessBatchStepper
+from sp_gym.envs._parallel import ProcessBatchStepper, check_timeout
 from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
-from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
+from sp_gym.errors import (
+    InvalidActionError,
+    InvalidParameterError,
+    NotCopyableError,
+    ResetNeededError,
+    UnknownArgumentError,
+)
 from sp_gym.integrate import (
     ADAPT_H_LAST,
     HOLD,
@@ -74,6 +87,10 @@ class SlowFastVectorEnv(VectorEnv):
             (:mod:`sp_gym.envs._parallel`), with identical results; the kernels themselves stay
             single-threaded. One per core is the sensible maximum. Call :meth:`close` to stop
             the workers.
+        worker_timeout: with ``workers > 1``, seconds to wait for a worker's reply before
+            :class:`~sp_gym.errors.WorkerTimeoutError` (default: the environment variable
+            ``SP_GYM_WORKER_TIMEOUT``, else 60; ``math.inf``: no limit), so that a stopped or
+            hung worker cannot hang ``step`` for ever. Ignored (but checked) with one worker.
         **kwargs: the single env's keyword arguments (validated by it).
     """
 
@@ -82,7 +99,7 @@ class SlowFastVectorEnv(VectorEnv):
     def __init__(self, env_cls: type[SlowFastEnv], num_envs: int = 1,
                  max_episode_steps: int | None = None, eps: Any = None, workers: int = 1,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-                 **kwargs: Any) -> None:
+                 worker_timeout: float | None = None, **kwargs: Any) -> None:
         modes = {"next_step": AutoresetMode.NEXT_STEP, "same_step": AutoresetMode.SAME_STEP}
         mode = autoreset_mode if autoreset_mode in modes.values() else modes.get(
             autoreset_mode if isinstance(autoreset_mode, str) else "")
@@ -96,6 +113,8 @@ class SlowFastVectorEnv(VectorEnv):
             raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise InvalidParameterError(f"workers must be an integer >= 1, got {workers!r}")
+        if worker_timeout is not None:
+            worker_timeout = check_timeout(worker_timeout)
         if workers > num_envs:
             raise InvalidParameterError(
                 f"workers={workers} exceeds num_envs={num_envs}; use at most one worker per env")
@@ -130,8 +149,10 @@ class SlowFastVectorEnv(VectorEnv):
         self.workers = int(workers)
         self._pool: ProcessBatchStepper | None = None
         self._pool_bound = False
+        #: why the envs' states are undefined (an interrupted pooled step) until reset, or None
+        self._needs_reset: str | None = None
         if self.workers > 1:
-            self._pool = ProcessBatchStepper(self.workers, self.num_envs)
+            self._pool = ProcessBatchStepper(self.workers, self.num_envs, timeout=worker_timeout)
             self.Y = self._pool.array("Y", (self.num_envs, n_y))
             self._A = self._pool.array("A", (self.num_envs, self.system.n_u))
             self._active = self._pool.array("active", (self.num_envs,), np.bool_)
@@ -240,7 +261,13 @@ class SlowFastVectorEnv(VectorEnv):
         """Reset every env; ``options={"state": Y}`` sets ``(num_envs, n_x + n_z)`` states.
 
         ``seed``: an integer (env ``i`` gets ``seed + i``) or one seed per env; a ``None`` entry
-        keeps that env's generator (as ``reset(seed=None)`` of a single env does)."""
+        keeps that env's generator (as ``reset(seed=None)`` of a single env does).
+
+        With ``workers > 1`` this first waits until no worker is still busy with an interrupted
+        step (:meth:`ProcessBatchStepper.sync`), so that none writes a state after it.
+        """
+        if self._pool is not None:
+            self._pool.sync()
         if seed is not None:
             seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
             if len(seeds) != self.num_envs:
@@ -264,6 +291,7 @@ class SlowFastVectorEnv(VectorEnv):
         self.CTX[:, ADAPT_H_LAST] = 0.0
         self._steps[:] = 0
         self._prev_done[:] = False
+        self._needs_reset = None
         info = self._reset_info(np.ones(self.num_envs, dtype=bool))
         for k in list(info):
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
@@ -285,6 +313,8 @@ class SlowFastVectorEnv(VectorEnv):
                 "cost": cost, "h": hs}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._needs_reset is not None:
+            self._refuse_step()
         A = np.asarray(actions, dtype=np.float64)
         shape = (self.num_envs, self.system.n_u)
         if A.shape != shape:
@@ -305,7 +335,12 @@ class SlowFastVectorEnv(VectorEnv):
             assert self._pool is not None
             self._A[:] = A
             self._active[:] = active
-            self._pool.step()
+            try:
+                self._pool.step()
+            except BaseException as exc:  # the step is half done: undefined until reset
+                if not self._pool.stopped:  # (a stopped pool says so itself, for good)
+                    self._needs_reset = f"{type(exc).__name__} while the workers stepped"
+                raise
         elif self._lanes is not None:
             kernel, lane_ok, fallback = self._lanes
             kernel(self.Y, A, self.CTX, active, self._out, lane_ok, fallback)
@@ -379,6 +414,25 @@ class SlowFastVectorEnv(VectorEnv):
                 info[f"_{k}"] = done.copy()
             obs[done] = self.Y[done].astype(np.float32)
         return obs, rewards, terminated, truncated, info
+
+    def _refuse_step(self) -> NoReturn:
+        """Raise :class:`ResetNeededError`: the last step was interrupted."""
+        raise ResetNeededError(
+            f"SlowFastVectorEnv.step after an interrupted step ({self._needs_reset}): the envs' "
+            "states are undefined; call reset() first (it resynchronises the worker processes)")
+
+    def __reduce_ex__(self, protocol: Any) -> Any:
+        """Refuse ``copy``, ``deepcopy`` and ``pickle`` while worker processes run; else as any
+        object. A copy would share (and, failing or collected, close) the original's sockets
+        and shared memory."""
+        if self._pool is not None:
+            raise NotCopyableError(
+                f"a SlowFastVectorEnv with workers={self.workers} cannot be copied or pickled: "
+                "its worker processes, sockets and shared memory belong to this object. Build a "
+                "new env with the same arguments (e.g. gym.make_vec(id, num_envs=..., "
+                f"vectorization_mode='vector_entry_point', workers={self.workers}, ...)), or "
+                "close() this one first to copy it as a one-process env")
+        return super().__reduce_ex__(protocol)
 
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
