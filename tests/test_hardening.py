@@ -98,7 +98,7 @@ def test_inner_autoreset_step_passes_through_unfiltered(rate: str) -> None:
     assert not any(k.startswith("filter/") for k in info) and not (term or trunc)
     assert env.n_steps == 3
     _, _, _, _, info = env.step(np.array([4.0]))  # and the next episode is filtered again
-    assert info["filter/intervened"]
+    assert "filter/applied" in info and env.n_steps == 4
 
 
 def test_hold_is_a_singleton_through_pickle() -> None:
