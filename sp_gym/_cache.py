@@ -293,21 +293,18 @@ def compile_subject(label: str) -> None:
     _subject = label
 
 
-def _announce() -> None:
-    """On a cache miss: one line per subject and process saying what is compiled, and why once."""
+def _announce(where: str | None = None) -> None:
+    """On a cache miss: one line per subject and process saying what is compiled, and why once
+    (``where``: why not into the cache, e.g. an unusable directory)."""
     if _subject in _announced:
         return
     _announced.add(_subject)
-    print(f"sp_gym: compiling {_subject} kernels (once; cached in {cache_dir()}) ...",
-          file=sys.stderr, flush=True)
+    how = f"once; cached in {cache_dir()}" if where is None else where
+    print(f"sp_gym: compiling {_subject} kernels ({how}) ...", file=sys.stderr, flush=True)
 
 
 def _announce_uncached() -> None:
-    if _subject in _announced:
-        return
-    _announced.add(_subject)
-    print(f"sp_gym: compiling {_subject} kernels (in memory: the cache directory is unusable) ...",
-          file=sys.stderr, flush=True)
+    _announce("in memory: the cache directory is unusable")
 
 
 # --- numba integration ---------------------------------------------------------------------

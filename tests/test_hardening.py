@@ -212,9 +212,9 @@ def test_projection_onto_halfspace_and_box_matches_enumeration() -> None:
     assert checked > 1000 and infeasible > 50
 
 
-@pytest.mark.parametrize("method", ["qp", "half_sontag", "softplus"])
-def test_closed_form_filters_stay_in_the_action_space(method: str) -> None:
-    env = CBFSafetyFilter(gym.make(ARM, eps=0.005), method=method)
+def _largest_applied_input(method: str, **bounds) -> float:
+    """Largest ``|V_i|`` applied over 400 steps of random nominals (seeded) on the arm."""
+    env = CBFSafetyFilter(gym.make(ARM, eps=0.005), method=method, **bounds)
     env.reset(seed=0)
     env.action_space.seed(0)
     worst = 0.0
@@ -223,21 +223,18 @@ def test_closed_form_filters_stay_in_the_action_space(method: str) -> None:
         worst = max(worst, float(np.max(np.abs(info["filter/applied"]))))
         if term or trunc:
             env.reset()
+    return worst
+
+
+@pytest.mark.parametrize("method", ["qp", "half_sontag", "softplus"])
+def test_closed_form_filters_stay_in_the_action_space(method: str) -> None:
+    worst = _largest_applied_input(method)
     assert worst <= 60.0
     assert worst > 55.0  # the bound is reached: without it these nominals exceed 60 V
 
 
 def test_unbounded_filter_exceeds_the_action_space_with_u_max_none() -> None:
-    env = CBFSafetyFilter(gym.make(ARM, eps=0.005), method="qp", u_max=None)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    worst = 0.0
-    for _ in range(400):
-        _, _, term, trunc, info = env.step(env.action_space.sample())
-        worst = max(worst, float(np.max(np.abs(info["filter/applied"]))))
-        if term or trunc:
-            env.reset()
-    assert worst > 60.0
+    assert _largest_applied_input("qp", u_max=None) > 60.0
 
 
 def test_bounded_qp_is_the_box_constrained_qp() -> None:
