@@ -573,7 +573,7 @@ class OSQPFilter:
         # a fixed adaptive_rho_interval: OSQP's default (0) adapts rho on a timer, so the same
         # problem could take other iterations and give other last digits from run to run
         settings = dict(verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
-                        warm_starting=True, max_iter=20000, adaptive_rho_interval=25)
+                        warm_starting=True, max_iter=20000, adaptive_rho_interval=50)
         self._setups: list[tuple[tuple[Any, ...], dict[str, Any]]] = [
             ((sp.csc_matrix(np.eye(n_u)), np.zeros(n_u), self._a_pattern, self._l.copy(),
               self._u.copy()), settings)]
