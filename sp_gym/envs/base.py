@@ -256,7 +256,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._y_prev[:] = it.y
         self.last_action = a.copy()
         self.n_steps_taken += 1
-        finite = it.step(a if self._action_filter is None else self._action_filter(it.x, a))  # False also beyond float32's range (see the stepper)
+        u = a if self._action_filter is None else self._action_filter(it.x, a)
+        finite = it.step(u)  # False also beyond float32's range (see the stepper)
         out = it.out
         if not finite:
             it.y[:] = self._y_prev

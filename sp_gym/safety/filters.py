@@ -156,6 +156,15 @@ def _clip(v, lo, hi):
 
 
 @njit_inline
+def _distance(u, v):
+    """:math:`\\|u - v\\|`."""
+    d = 0.0
+    for i in range(u.shape[0]):
+        d += (u[i] - v[i]) ** 2
+    return math.sqrt(d)
+
+
+@njit_inline
 def _box_condition(a, b, t, lam, lo, hi):
     """:math:`a + b^\\top \\mathrm{clip}(t + \\lambda b, lo, hi)`, non-decreasing in ``lam``."""
     g = a
@@ -240,20 +249,14 @@ def apply_filter_bounded(a, b, u_des, method, sigma, bounded, lo, hi, t, u_out):
             inside = False
     if inside:
         return status, corr
-    feasible = True
-    if status == 3:
+    if status == 3:  # fallback: the nominal, saturated to the box
         for i in range(n):
             u_out[i] = _clip(u_des[i], lo[i], hi[i])
-    else:
-        for i in range(n):
-            t[i] = u_des[i] if method == 0 else u_out[i]
-        feasible = project_halfspace_box(a, b, t, lo, hi, u_out)
-    corr = 0.0
+        return 3, _distance(u_out, u_des)
     for i in range(n):
-        corr += (u_out[i] - u_des[i]) ** 2
-    corr = math.sqrt(corr)
-    if status == 3:
-        return 3, corr
+        t[i] = u_des[i] if method == 0 else u_out[i]
+    feasible = project_halfspace_box(a, b, t, lo, hi, u_out)
+    corr = _distance(u_out, u_des)
     if not feasible:
         return 2, corr
     if method == 0:  # exact: any change is an intervention

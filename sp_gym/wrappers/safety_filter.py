@@ -265,7 +265,6 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         return obs, reward, terminated, truncated, info
 
 
-
 def resolve_bounds(base: SlowFastEnv, u_min: Any, u_max: Any) -> tuple[Any, Any]:
     """``(u_min, u_max)`` for a filter wrapper: ``u_max="action_space"`` gives the bounds of
     ``base``'s action space, anything else passes through (validated by the filter)."""
@@ -280,4 +279,3 @@ def resolve_bounds(base: SlowFastEnv, u_min: Any, u_max: Any) -> tuple[Any, Any]
         return (np.asarray(space.low, dtype=np.float64).copy(),  # type: ignore[attr-defined]
                 np.asarray(space.high, dtype=np.float64).copy())  # type: ignore[attr-defined]
     return u_min, u_max
-
