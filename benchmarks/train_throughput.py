@@ -6,7 +6,7 @@ Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) f
 
 1. SB3 PPO on ``Pendulum-v1`` (``make_vec_env``: single envs + ``Monitor`` in a
    ``DummyVecEnv``, ``n_envs`` 4, ``n_steps`` 256, ``batch_size`` 256, 10 epochs, ``[64, 64]``);
-2. ``train/train.py`` on ``sp_gym/ArmMotor-v0`` through the ``qp`` filter with its own
+2. ``sp-gym train`` on ``sp_gym/ArmMotor-v0`` through the ``qp`` filter with its own
    hyperparameters (the same PPO ones, plus ``VecNormalize``, the safety penalty and its
    callbacks and logging; no evaluation nor checkpoints) with ``--vec dummy``;
 3. the same with ``--vec native`` (the default), the same ``n_envs``;
@@ -32,11 +32,9 @@ from pathlib import Path
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "train"))
 
-from common import load_hyperparams  # noqa: E402
-
-import train as train_script  # noqa: E402
+import sp_gym.training.train as train_script  # noqa: E402
+from sp_gym.training.common import load_hyperparams  # noqa: E402
 
 ARM = "sp_gym/ArmMotor-v0"
 PPO_KW = {"n_steps": 256, "batch_size": 256, "n_epochs": 10,

@@ -72,6 +72,27 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+#: subcommands that are whole scripts of their own (the ``train`` extra): ``sp-gym NAME ARGS``
+#: runs ``sp_gym.training.NAME.main(ARGS)``.
+_PASSTHROUGH = {"train": "sp_gym.training.train", "evaluate": "sp_gym.training.evaluate"}
+_PASSTHROUGH_HELP = {"train": "train a nominal policy through the safety filter",
+                     "evaluate": "evaluate a trained policy over eps, filtered and unfiltered"}
+
+
+def _passthrough(name: str, argv: Sequence[str]) -> int:
+    import importlib
+
+    try:
+        module = importlib.import_module(_PASSTHROUGH[name])
+        return int(module.main(list(argv)))
+    except ModuleNotFoundError as err:
+        if err.name and err.name.split(".")[0] in ("stable_baselines3", "torch", "yaml"):
+            print(f"sp-gym: error: sp-gym {name} needs the train extra ({err.name} is missing): "
+                  "pip install -c constraints.txt -e '.[train]'", file=sys.stderr)
+            return 2
+        raise
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sp_gym import __version__
 
@@ -90,6 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="reproduce_out", help="output directory (default: reproduce_out)")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     rp.set_defaults(func=_reproduce)
+    for name in _PASSTHROUGH:
+        sub.add_parser(name, add_help=False,
+                       help=f"{_PASSTHROUGH_HELP[name]} (sp-gym {name} --help: its arguments)")
     return parser
 
 
@@ -99,6 +123,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     like argparse. Anything else (a bug, a solver that cannot be set up) keeps its traceback."""
     from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _PASSTHROUGH:
+        return _passthrough(argv[0], argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -1,6 +1,6 @@
 """stable-baselines3 on the native vector envs: one compiled call per step for all envs.
 
-:func:`make_sb3_vec_env` builds the training stack of ``train/train.py`` on a native vector env
+:func:`make_sb3_vec_env` builds the training stack of ``sp-gym train`` on a native vector env
 (``SlowFastVectorEnv`` with ``autoreset_mode="same_step"`` -> [``VectorCBFSafetyFilter``] ->
 ``VectorSafetyMonitor`` -> action rescaling to ``[-1, 1]`` -> [``VectorSafetyPenalty``]) and
 hands it to SB3 through :class:`SB3VecEnv`, an SB3 ``VecEnv`` with SB3's conventions:
@@ -317,7 +317,7 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
                      seed: int | Sequence[int | None] | None = None,
                      episode_stats: bool = True, monitor_file: str | None = None,
                      override_existing: bool = True, **env_kwargs: Any) -> Any:
-    """``train/train.py``'s training stack on one native vector env, as an SB3 ``VecEnv``.
+    """``sp-gym train``'s training stack on one native vector env, as an SB3 ``VecEnv``.
 
     The same wrappers, in the same order, as ``train.py``'s single-env stack
     (:func:`sp_gym.evaluation.make_env` + ``SafetyPenalty`` + SB3 ``Monitor``): the native env

@@ -27,9 +27,8 @@ from sp_gym.sb3 import make_sb3_vec_env, split_infos
 from sp_gym.wrappers import MONITOR_INFO_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "train"))
-train_script = importlib.import_module("train")
-common = importlib.import_module("common")
+train_script = importlib.import_module("sp_gym.training.train")
+common = importlib.import_module("sp_gym.training.common")
 
 ARM = "sp_gym/ArmMotor-v0"
 TOY = "sp_gym/Toy-v0"

@@ -1,4 +1,4 @@
-"""Hardening of ``train/train.py`` and ``train/evaluate.py`` (issue 15, items 2, 5, 6, 10):
+"""Hardening of ``sp-gym train`` and ``sp-gym evaluate`` (``sp_gym.training``) (issue 15, items 2, 5, 6, 10):
 
 * a finished run directory survives a failing or a second command byte for byte (``--overwrite``
   is the only way to replace it; arguments are validated before anything is deleted);
@@ -29,9 +29,8 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "train"))
-train_script = importlib.import_module("train")
-evaluate_script = importlib.import_module("evaluate")
+train_script = importlib.import_module("sp_gym.training.train")
+evaluate_script = importlib.import_module("sp_gym.training.evaluate")
 
 TOY = "sp_gym/Toy-v0"
 ARM = "sp_gym/ArmMotor-v0"

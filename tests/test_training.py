@@ -1,5 +1,5 @@
-"""Tests of the training and evaluation layer: ``train/train.py``, ``train/evaluate.py``,
-``train/common.py``, ``train/sp_gym_callbacks.py``, ``sp_gym.evaluation`` (``parse_eps_grid``,
+"""Tests of the training and evaluation layer: ``sp_gym.training.train``, ``.evaluate``,
+``.common``, ``.callbacks``, ``sp_gym.evaluation`` (``parse_eps_grid``,
 ``make_env``, ``violation_rates``, ``wilson_interval``), ``sp_gym.wrappers.RandomEps`` and
 ``SlowFastEnv.set_eps``.
 
@@ -15,8 +15,8 @@
 * the CLI's argument validation; the windowed statistics of ``SafetyStatsCallback``;
 * ``RandomEps`` (bounds, log-uniform shape, seeding, validation), ``set_eps`` against a fresh env.
 
-The train/ scripts are not a package; they are imported from ``train/`` and run in-process
-(``main(argv)``) except where the exit status of the script itself is tested.
+The commands run in-process (``main(argv)``) except where the exit status of the script itself
+is tested (``train/train.py``, ``train/evaluate.py`` in the checkout, ``sp-gym train``).
 """
 
 from __future__ import annotations
@@ -43,11 +43,10 @@ from sp_gym.evaluation import make_env, parse_eps_grid, violation_rates, wilson_
 from sp_gym.wrappers import CBFSafetyFilter, RandomEps, parse_eps_dist
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "train"))
-common_script = importlib.import_module("common")
-evaluate_script = importlib.import_module("evaluate")  # i.e. `import evaluate as evaluate_script`
-train_script = importlib.import_module("train")
-SafetyStatsCallback = importlib.import_module("sp_gym_callbacks").SafetyStatsCallback
+common_script = importlib.import_module("sp_gym.training.common")
+evaluate_script = importlib.import_module("sp_gym.training.evaluate")
+train_script = importlib.import_module("sp_gym.training.train")
+SafetyStatsCallback = importlib.import_module("sp_gym.training.callbacks").SafetyStatsCallback
 
 TOY = "sp_gym/Toy-v0"
 ARM = "sp_gym/ArmMotor-v0"
@@ -695,7 +694,7 @@ def test_load_hyperparams_validation(tmp_path: Path) -> None:
 def test_default_hyperparams_build_models(tmp_path: Path, algo: str) -> None:
     import torch
 
-    data = yaml.safe_load((ROOT / "train" / "hyperparams" / f"{algo}.yaml").read_text())
+    data = yaml.safe_load((common_script.HYPERPARAMS / f"{algo}.yaml").read_text())
     for env_id in sp_gym.ENV_IDS:  # every registered env has a block
         hp = common_script.load_hyperparams(algo, env_id)
         assert hp == data[env_id]

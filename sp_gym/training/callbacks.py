@@ -8,8 +8,9 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-from common import write_json
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+
+from sp_gym.training.common import write_json
 
 
 class SafetyStatsCallback(BaseCallback):

@@ -1,0 +1,432 @@
+"""Train a nominal policy through the reduced-order safety filter (stable-baselines3).
+
+    sp-gym train --env sp_gym/ArmMotor-v0 --algo ppo --eps 0.005 --filter qp \
+        --timesteps 400000 --seed 0 --out runs/arm_ppo_qp
+
+Writes into ``--out``: ``model.zip``, ``config.json`` (the exact arguments and hyperparameters),
+``vecnormalize.pkl`` (observation/reward normalisation, when used), ``checkpoints/`` (every
+``--checkpoint-freq`` steps, model + normalisation + replay buffer for off-policy algorithms;
+0: no checkpoints), ``progress.csv`` and TensorBoard logs. A non-empty ``--out`` is refused
+unless ``--overwrite`` (delete that run's files first) or ``--resume`` (continue from the newest
+checkpoint; refused where ``--env``, ``--algo``, ``--filter``, ``--eps``, ``--eps-dist``,
+``--seed`` or the hyperparameters differ from the run's ``config.json``). On ``--resume`` the
+earlier ``progress.csv`` is moved aside whole as ``progress.csv.1`` (``.2``, ... on later
+resumes; its rows after the checkpoint's step are those of the interrupted, redone stretch) and
+``progress.csv`` starts again at the checkpoint. Every argument is checked before anything in
+``--out`` is written or deleted; bad input prints one line ``train.py: error: ...`` (exit 2).
+Every ``--eval-freq`` steps the deterministic policy is evaluated on ``--eval-episodes``
+episodes of a separate env (SB3's ``EvalCallback``; the shaped training reward, penalties
+included); the best one is kept as ``best_model.zip`` + ``best_vecnormalize.pkl`` (``best.json``
+says when; every evaluation is kept in ``evaluations.npz``, which ``--resume`` extends), which
+``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
+in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
+
+The training envs run on one native vector env (``--vec native``, the default: one compiled
+call steps every env, :mod:`sp_gym.sb3`; one ``monitor/native.monitor.csv`` for all envs) or
+as single envs in SB3's ``DummyVecEnv`` (``--vec dummy``: one ``monitor/<rank>.monitor.csv``
+per env). Both build the same wrappers and, with the same seeds, give the same transitions;
+``--eps-dist`` (a per-episode ``eps``) needs ``--vec dummy`` and is what it defaults to there.
+The evaluation env follows ``--vec`` too.
+
+Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
+(keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
+the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``
+(:class:`sp_gym.wrappers.SafetyPenalty`, training reward only: SB3's Monitor, hence
+``rollout/ep_rew_mean``, sees the shaped reward; ``evaluate.py`` reports the task reward),
+``action_noise_std`` (TD3), and
+``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sp_gym.errors import InvalidParameterError
+from sp_gym.evaluation import FILTERS, make_env
+from sp_gym.training.common import (
+    ALGOS,
+    NON_ALGO_KEYS,
+    check_eps,
+    check_filter,
+    env_kwargs,
+    load_hyperparams,
+    read_config,
+    run_cli,
+    seed_everything,
+    set_torch_threads,
+    write_json,
+)
+from sp_gym.wrappers import MONITOR_INFO_KEYS, SafetyPenalty, parse_eps_dist
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="sp_gym/ArmMotor-v0")
+    p.add_argument("--algo", default="ppo", choices=ALGOS)
+    p.add_argument("--eps", type=float, default=0.005, help="timescale parameter (fixed)")
+    p.add_argument("--eps-dist", default=None,
+                   help="draw eps per episode, e.g. loguniform:1e-3:3e-2 (overrides --eps)")
+    p.add_argument("--filter", default="qp", choices=FILTERS)
+    p.add_argument("--timesteps", type=int, default=400_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--hyperparams", default=None, help="yaml file (default: the hyperparams/ALGO.yaml shipped in sp_gym.training)")
+    p.add_argument("--checkpoint-freq", type=int, default=50_000,
+                   help="env steps between checkpoints (0: none)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: faster on 2 cores)")
+    p.add_argument("--eval-freq", type=int, default=100_000,
+                   help="env steps between evaluations of the deterministic policy (0: none); "
+                        "the best one is kept as best_model.zip")
+    p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from the newest checkpoint in --out (same --env, --algo, "
+                        "--filter, --eps, --eps-dist, --seed and hyperparameters as config.json)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (its models, checkpoints and logs are "
+                        "deleted); without it (or --resume) a non-empty --out is refused")
+    p.add_argument("--vec", default=None, choices=VEC_MODES,
+                   help="native: one compiled vector env for all training envs (default; "
+                        "--eps-dist needs dummy, the default then); dummy: single envs in "
+                        "SB3's DummyVecEnv")
+    p.add_argument("--no-progress-bar", action="store_true")
+    return p
+
+
+#: ``--vec`` choices: sp_gym's native vector env (:mod:`sp_gym.sb3`) or SB3's DummyVecEnv.
+VEC_MODES = ("native", "dummy")
+
+
+def resolve_vec(args: argparse.Namespace) -> str:
+    """``--vec``, defaulting to ``native`` (``dummy`` with ``--eps-dist``, which draws ``eps``
+    per episode: the native vector env keeps one ``eps`` per env)."""
+    if args.vec is None:
+        return "dummy" if args.eps_dist else "native"
+    if args.vec == "native" and args.eps_dist:
+        raise InvalidParameterError(
+            f"--vec native does not support --eps-dist {args.eps_dist} (the native vector env "
+            "keeps one eps per env); use --vec dummy, or a fixed --eps")
+    return str(args.vec)
+
+
+#: Seed offset of the evaluation env (its episodes never coincide with training's or evaluate.py's).
+EVAL_SEED_OFFSET = 500_000
+
+
+def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, training: bool = True) -> Any:
+    """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``), or with
+    ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``);
+    a native vector env (:func:`sp_gym.sb3.make_sb3_vec_env`) or a ``DummyVecEnv`` of single
+    envs by ``args.vec`` (the same wrappers and seeds either way)."""
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if args.filter != "none" else 0.0,
+               "violation": float(hp.get("violation_penalty", 0.0))}
+    n_envs = int(hp.get("n_envs", 1)) if training else 1
+    if resolve_vec(args) == "native":
+        from sp_gym.sb3 import make_sb3_vec_env
+
+        kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
+        (out / "monitor").mkdir(parents=True, exist_ok=True)
+        return make_sb3_vec_env(
+            args.env, n_envs, eps=None if args.eps_dist else args.eps, filter=args.filter,
+            rescale=True, intervention_penalty=penalty["intervention"],
+            violation_penalty=penalty["violation"],
+            seed=[args.seed + 1000 * r + (0 if training else EVAL_SEED_OFFSET)
+                  for r in range(n_envs)],
+            monitor_file=str(out / "monitor" / "native") if training else None,
+            override_existing=not args.resume, **kwargs)
+
+    def factory(rank: int) -> Any:
+        def _make() -> Any:
+            kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
+            env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
+                           rescale=True, eps_dist=args.eps_dist, **kwargs)
+            if any(penalty.values()):
+                env = SafetyPenalty(env, **penalty)
+            # on --resume, append to the episode logs instead of truncating them
+            env = Monitor(env, str(out / "monitor" / f"{rank}") if training else None,
+                          info_keywords=MONITOR_INFO_KEYS, override_existing=not args.resume)
+            env.reset(seed=args.seed + 1000 * rank + (0 if training else EVAL_SEED_OFFSET))
+            return env
+        return _make
+
+    (out / "monitor").mkdir(parents=True, exist_ok=True)
+    return DummyVecEnv([factory(r) for r in range(int(hp.get("n_envs", 1)) if training else 1)])
+
+
+def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
+    import stable_baselines3 as sb3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    kwargs = {k: v for k, v in hp.items() if k not in NON_ALGO_KEYS}
+    for key in ("learning_rate", "clip_range"):
+        if isinstance(kwargs.get(key), str):
+            kwargs[key] = parse_schedule(key, kwargs[key])
+    if isinstance(kwargs.get("policy_kwargs"), str):
+        kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict})  # noqa: S307
+    if "action_noise_std" in hp:
+        n = venv.action_space.shape[0]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n), float(hp["action_noise_std"]) * np.ones(n))
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+    return cls(hp.get("policy", "MlpPolicy"), venv, seed=args.seed, verbose=0,
+               tensorboard_log=str(out / "tb"), **kwargs)
+
+
+def parse_schedule(key: str, spec: str) -> Any:
+    """rl-baselines3-zoo's ``lin_<v>``: a value decaying linearly from ``v`` to 0 over training."""
+    if not spec.startswith("lin_"):
+        raise InvalidParameterError(f"{key}: expected a number or 'lin_<value>', got {spec!r}")
+    try:
+        v0 = float(spec[4:])
+    except ValueError:
+        raise InvalidParameterError(
+            f"{key}: expected a number or 'lin_<value>', got {spec!r}") from None
+
+    def schedule(progress_remaining: float) -> float:
+        return progress_remaining * v0
+
+    return schedule
+
+
+def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv: Any) -> Any:
+    """SB3's ``EvalCallback`` keeping the best deterministic policy (by the shaped training
+    reward, penalties included) as ``best_model.zip`` + ``best_vecnormalize.pkl``; ``best.json``
+    records when, and lets ``--resume`` continue the comparison."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sp_gym.training.callbacks import ResumableEvalCallback, SaveBestStats
+
+    eval_env = make_vec_env(args, hp, out, training=False)
+    if isinstance(venv, VecNormalize):
+        # statistics are copied from the training env before every evaluation
+        eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=venv.gamma)
+    n_envs = int(hp.get("n_envs", 1))
+    cb = ResumableEvalCallback(eval_env, callback_on_new_best=SaveBestStats(out),
+                               n_eval_episodes=args.eval_episodes,
+                               eval_freq=max(args.eval_freq // n_envs, 1), best_model_save_path=str(out),
+                               log_path=str(out), deterministic=True, verbose=0, resume=args.resume)
+    best = out / "best.json"
+    if args.resume and best.exists():
+        cb.best_mean_reward = float(json.loads(best.read_text())["mean_reward"])
+    return cb
+
+
+def newest_checkpoint(out: Path) -> Path | None:
+    ckpts = sorted((out / "checkpoints").glob("model_*_steps.zip"),
+                   key=lambda p: int(p.stem.split("_")[1]))
+    return ckpts[-1] if ckpts else None
+
+
+#: What train.py (and evaluate.py, by default) writes into a run directory: ``--overwrite``
+#: deletes these, and nothing else.
+RUN_FILES = ("model.zip", "vecnormalize.pkl", "config.json", "best_model.zip",
+             "best_vecnormalize.pkl", "best.json", "evaluations.npz", "evaluations.partial.npz",
+             "progress.csv", "eval.csv", "violation_rate.png")
+RUN_DIRS = ("checkpoints", "monitor", "tb")
+#: ``args`` keys that must match the run's ``config.json`` on ``--resume`` (its provenance).
+RESUME_KEYS = ("env", "algo", "filter", "eps", "eps_dist", "seed")
+
+
+def validate(args: argparse.Namespace) -> dict[str, Any]:
+    """Check every argument (and the hyperparameters, by building one env and the schedules)
+    before anything is written; return the hyperparameters."""
+    check_eps(args.eps)
+    if args.eps_dist:
+        parse_eps_dist(args.eps_dist)
+    if args.timesteps < 1:
+        raise InvalidParameterError(f"--timesteps must be >= 1, got {args.timesteps}")
+    if args.eval_freq < 0 or args.eval_episodes < 1:
+        raise InvalidParameterError(f"need --eval-freq >= 0 and --eval-episodes >= 1, got "
+                                    f"{args.eval_freq}, {args.eval_episodes}")
+    if args.checkpoint_freq < 0:
+        raise InvalidParameterError(
+            f"--checkpoint-freq must be >= 0 (0: no checkpoints), got {args.checkpoint_freq}")
+    if args.threads < 1:
+        raise InvalidParameterError(f"--threads must be >= 1, got {args.threads}")
+    if args.seed < 0:
+        raise InvalidParameterError(f"--seed must be >= 0, got {args.seed}")
+    if args.resume and args.overwrite:
+        raise InvalidParameterError("--resume and --overwrite exclude each other: continue the "
+                                    "run in --out or replace it")
+    hp = load_hyperparams(args.algo, args.env, args.hyperparams)
+    check_filter(args.env, args.filter)
+    for key in ("learning_rate", "clip_range"):
+        if isinstance(hp.get(key), str):
+            parse_schedule(key, hp[key])
+    if isinstance(hp.get("policy_kwargs"), str):
+        try:
+            eval(hp["policy_kwargs"], {"dict": dict})  # noqa: S307
+        except Exception as exc:  # noqa: BLE001 (any error of the expression is the yaml's)
+            raise InvalidParameterError(
+                f"policy_kwargs: cannot evaluate {hp['policy_kwargs']!r}: {exc}") from None
+    vec = resolve_vec(args)
+    # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup);
+    # without gymnasium's RescaleAction warning about its float64 [-1, 1] bounds, which would
+    # otherwise come before a one-line error
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*precision lowered by casting to float32",
+                                category=UserWarning)
+        for kwargs in ({**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}, env_kwargs(hp)):
+            if vec == "native":
+                from sp_gym.sb3 import make_sb3_vec_env
+
+                make_sb3_vec_env(args.env, 1, eps=args.eps, filter=args.filter,
+                                 episode_stats=False, **kwargs).close()
+            else:
+                make_env(args.env, None if args.eps_dist else args.eps, args.filter,
+                         rescale=True, eps_dist=args.eps_dist, **kwargs).close()
+    return hp
+
+
+def check_resume_provenance(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> None:
+    """On ``--resume``: the arguments that define the run must be those in its ``config.json``."""
+    cfg = out / "config.json"
+    if not cfg.is_file():
+        return
+    config = read_config(cfg)
+    old_args = config.get("args", {})
+    diffs = [f"--{key.replace('_', '-')} {getattr(args, key)} (run: {old_args[key]})"
+             for key in RESUME_KEYS if key in old_args and old_args[key] != getattr(args, key)]
+    old_hp = config.get("hyperparams")
+    new_hp = json.loads(json.dumps(hp, default=float))
+    if old_hp is not None and old_hp != new_hp:
+        keys = sorted(k for k in {*old_hp, *new_hp} if old_hp.get(k) != new_hp.get(k))
+        diffs.append(f"other hyperparameters ({', '.join(keys)})")
+    if diffs:
+        raise InvalidParameterError(
+            f"--resume: the run in {out} was started with other arguments ({cfg.name}): "
+            f"{'; '.join(diffs)}; resume with the run's own arguments, or start a new run "
+            "(another --out, or --overwrite)")
+
+
+def next_free(path: Path) -> Path:
+    """``path.1``, ``path.2``, ...: the first that does not exist."""
+    n = 1
+    while path.with_name(f"{path.name}.{n}").exists():
+        n += 1
+    return path.with_name(f"{path.name}.{n}")
+
+
+def prepare_run_dir(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> Path | None:
+    """Refuse a non-empty ``out`` (unless ``--overwrite`` or ``--resume``), check ``--resume``'s
+    provenance, and only then clear (``--overwrite``) or set aside (``--resume``: the old
+    ``progress.csv`` becomes ``progress.csv.N``) what is there. Returns the checkpoint to resume
+    from, if any."""
+    if out.exists() and not out.is_dir():
+        raise InvalidParameterError(f"--out {out} exists and is not a directory")
+    occupied = out.is_dir() and any(out.iterdir())
+    ckpt = None
+    if args.resume:
+        check_resume_provenance(args, hp, out)
+        ckpt = newest_checkpoint(out)
+        if ckpt is None and occupied:
+            raise InvalidParameterError(
+                f"--resume: no checkpoint in {out / 'checkpoints'} to continue from; use "
+                "--overwrite to start the run in it again")
+    elif occupied and not args.overwrite:
+        raise InvalidParameterError(
+            f"--out {out} is not empty (it holds an earlier run); pass --overwrite to replace it "
+            "or --resume to continue it")
+    # everything is checked: from here on files change
+    if args.overwrite and occupied:
+        import shutil
+
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
+        for old in out.glob("progress.csv.*"):
+            old.unlink()
+        for name in RUN_DIRS:
+            shutil.rmtree(out / name, ignore_errors=True)
+    if ckpt is not None and (out / "progress.csv").exists():
+        # SB3's csv logger truncates progress.csv: keep the earlier rows (up to the interruption)
+        kept = next_free(out / "progress.csv")
+        os.replace(out / "progress.csv", kept)
+        print(f"--resume: earlier progress rows kept in {kept}")
+    if args.resume and ckpt is None:
+        print(f"--resume: no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
+    return ckpt
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The command line: bad input prints one line ``train.py: error: ...`` and returns 2."""
+    return run_cli("train.py", run, argv)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Train (see the module docstring); raises :class:`sp_gym.errors.SPGymError` on bad input,
+    before anything in ``--out`` is written or deleted."""
+    args = build_parser().parse_args(argv)
+    hp = validate(args)
+    set_torch_threads(args.threads)
+    seed_everything(args.seed)
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sp_gym.training.callbacks import SafetyStatsCallback
+
+    out = Path(args.out)
+    ckpt = prepare_run_dir(args, hp, out)
+    out.mkdir(parents=True, exist_ok=True)
+    # "vec": the vector env the run used (args.vec is None when --vec was not given)
+    config = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
+              "argv": list(argv) if argv is not None else sys.argv[1:]}
+    venv = make_vec_env(args, hp, out)
+    if hp.get("normalize"):
+        stats = None if ckpt is None else ckpt.with_name(ckpt.stem.replace("model_", "model_vecnormalize_", 1) + ".pkl")
+        if stats is not None and stats.exists():
+            venv = VecNormalize.load(str(stats), venv)
+        else:
+            venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=hp.get("gamma", 0.99))
+    if ckpt is not None:
+        import stable_baselines3 as sb3
+
+        cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+        model = cls.load(str(ckpt), env=venv, tensorboard_log=str(out / "tb"))
+        buf = ckpt.with_name(ckpt.stem.replace("model_", "model_replay_buffer_", 1) + ".pkl")
+        if buf.exists() and hasattr(model, "load_replay_buffer"):
+            model.load_replay_buffer(str(buf))
+        config["resumed_from"] = str(ckpt)
+        print(f"resuming from {ckpt} at {model.num_timesteps} steps")
+    else:
+        model = build_model(args, hp, venv, out)
+    model.set_logger(configure(str(out), ["stdout", "csv", "tensorboard"]))
+    write_json(out / "config.json", config)
+    n_envs = int(hp.get("n_envs", 1))
+    callbacks: list[Any] = []
+    if args.checkpoint_freq > 0:  # 0: no checkpoints
+        callbacks.append(
+            CheckpointCallback(max(args.checkpoint_freq // n_envs, 1), str(out / "checkpoints"),
+                               name_prefix="model", save_replay_buffer=args.algo != "ppo",
+                               save_vecnormalize=bool(hp.get("normalize"))))
+    callbacks.append(SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)))
+    if args.eval_freq > 0:
+        callbacks.append(eval_callback(args, hp, out, venv))
+    callbacks = CallbackList(callbacks)
+    remaining = args.timesteps - model.num_timesteps
+    t0 = time.time()
+    if remaining > 0:
+        model.learn(remaining, callback=callbacks, reset_num_timesteps=ckpt is None,
+                    progress_bar=not args.no_progress_bar)
+    model.save(str(out / "model.zip"))
+    if hp.get("normalize"):
+        venv.save(str(out / "vecnormalize.pkl"))
+    config["train_seconds"] = round(time.time() - t0, 1)
+    config["num_timesteps"] = int(model.num_timesteps)
+    write_json(out / "config.json", config)
+    print(f"saved {out / 'model.zip'} after {model.num_timesteps} steps ({config['train_seconds']} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
