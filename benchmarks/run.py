@@ -1,7 +1,7 @@
 """sp_gym speed benchmarks: ratios against baselines measured in the same process.
 
 Run from a checkout: ``python benchmarks/run.py`` (``--quick`` for a short run). Prints a table
-and writes ``benchmarks/results.md``. Absolute times on shared machines drift; the ratios are
+and rewrites its section of ``benchmarks/results.md`` (the dated notes below it are kept). Absolute times on shared machines drift; the ratios are
 what to compare. Every timing is the median of several interleaved repeats, and every compiled
 path is warmed up first (numba compilation is not timed).
 """
@@ -132,6 +132,23 @@ def vector_rows(env_id: str, eps: float, sizes: tuple[int, ...], parallel: tuple
     for venv in venvs:
         venv.close()
     sync.close()
+
+
+BEGIN = "<!-- benchmarks/run.py: begin (rewritten by each run) -->"
+END = "<!-- benchmarks/run.py: end -->"
+
+
+def write_section(path: Path, table: str) -> None:
+    """Replace the run.py section of ``path`` (between :data:`BEGIN` and :data:`END`) with
+    ``table``, keeping the rest of the file (the dated measurement notes) as it is; a file
+    without the markers gets the section at its top."""
+    old = path.read_text() if path.exists() else ""
+    if BEGIN in old and END in old:
+        head, rest = old.split(BEGIN, 1)
+        new = head + table + rest.split(END, 1)[1]
+    else:
+        new = "# sp_gym benchmark results\n\n" + table + "\n" + old
+    path.write_text(new)
 
 
 def main() -> None:
@@ -265,14 +282,15 @@ def main() -> None:
         vector_rows(env_id, eps, sizes, parallel, n, reps, add, generic)
 
     lines = [
-        "# sp_gym benchmark results", "",
+        BEGIN, "",
         f"`python benchmarks/run.py{' --quick' if args.quick else ''}` on {platform.processor() or platform.machine()}, "
         f"Python {platform.python_version()}, numpy {np.__version__}. Ratios are against baselines "
         "measured in the same process.", "",
         "| measurement | value | note |", "|---|---|---|",
     ]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
-    Path(args.out).write_text("\n".join(lines) + "\n")
+    lines += ["", END]
+    write_section(Path(args.out), "\n".join(lines))
     print(f"wrote {args.out}")
 
 
