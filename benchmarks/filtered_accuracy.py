@@ -1,6 +1,7 @@
 """Accuracy of the filtered arm at the env's adaptive tolerances, against a converged solution.
 
-Run from a checkout: ``python benchmarks/filtered_accuracy.py`` (about 5 s with a warm kernel cache; deterministic).
+Run from a checkout: ``python benchmarks/filtered_accuracy.py`` (about 5 s with a warm kernel
+cache; deterministic).
 
 ``ArmMotor-v0`` under ``CBFSafetyFilter(method, rate="stage")`` for 3 s (300 steps) from the
 paper's start (``y = 0``, on ``q1 = q1_min``), with two nominals held over each step: the paper's

@@ -1,7 +1,8 @@
 """sp_gym speed benchmarks: ratios against baselines measured in the same process.
 
 Run from a checkout: ``python benchmarks/run.py`` (``--quick`` for a short run). Prints a table
-and rewrites its section of ``benchmarks/results.md`` (the dated notes below it are kept). Absolute times on shared machines drift; the ratios are
+and rewrites its section of ``benchmarks/results.md`` (the dated notes below it are kept).
+Absolute times on shared machines drift; the ratios are
 what to compare. Every timing is the median of several interleaved repeats, and every compiled
 path is warmed up first (numba compilation is not timed).
 """
@@ -44,7 +45,8 @@ def time_loop(fn: Callable[[int], None], n: int, repeats: int) -> float:
     return statistics.median(out)
 
 
-def time_interleaved(loops: dict[str, tuple[Callable[[int], None], int]], repeats: int) -> dict[str, float]:
+def time_interleaved(loops: dict[str, tuple[Callable[[int], None], int]],
+                     repeats: int) -> dict[str, float]:
     """:func:`time_loop` for several loops ``{name: (fn, n)}``, their repeats interleaved
     (round robin), so that a slow spell of the shared host hits all of them alike."""
     times: dict[str, list[float]] = {name: [] for name in loops}
@@ -121,11 +123,13 @@ def vector_rows(env_id: str, eps: float, sizes: tuple[int, ...], parallel: tuple
     add(f"SyncVectorEnv(16 x {name})", f"{sync_rate:,.0f}/s", "baseline")
     for size, workers, lanes in configs:
         rate = size / vec_t[f"{size}/{workers}/{lanes}"]
-        label = f"{name} native vector env, N={size}" + (f", workers={workers}" if workers > 1 else "")
+        label = (f"{name} native vector env, N={size}"
+                 + (f", workers={workers}" if workers > 1 else ""))
         if lanes:
             add(label, f"{rate:,.0f}/s", f"{rate / sync_rate:.1f}x SyncVectorEnv(16)")
         else:
-            fast = size / vec_t[f"{size}/{workers}/True"] if f"{size}/{workers}/True" in vec_t else math.nan
+            key = f"{size}/{workers}/True"
+            fast = size / vec_t[key] if key in vec_t else math.nan
             add(label + ", generic stepper (use_lanes=False)", f"{rate:,.0f}/s",
                 f"{rate / sync_rate:.1f}x SyncVectorEnv(16); lane-parallel stepper "
                 f"{fast / rate:.2f}x faster")
@@ -249,7 +253,8 @@ def main() -> None:
         add(f"{method}: compiled formula, called from Python", f"{t * 1e6:.2f} us", "given a, b")
         flt = CBFFilter(arm, method)
         t = time_loop(lambda i, f=flt: f(xs[i], uds[i]), n // 4, reps)
-        add(f"{method}: CBFFilter(x, u_des) incl. model + barrier", f"{t * 1e6:.2f} us", "Python API")
+        add(f"{method}: CBFFilter(x, u_des) incl. model + barrier", f"{t * 1e6:.2f} us",
+            "Python API")
     for label, kw in (("no bounds", {}), ("|u| <= 60 V", {"u_max": 60.0})):
         for comp in (False, True):
             flt = OSQPFilter(arm, components=comp, **kw)
@@ -283,7 +288,8 @@ def main() -> None:
 
     lines = [
         BEGIN, "",
-        f"`python benchmarks/run.py{' --quick' if args.quick else ''}` on {platform.processor() or platform.machine()}, "
+        f"`python benchmarks/run.py{' --quick' if args.quick else ''}` on "
+        f"{platform.processor() or platform.machine()}, "
         f"Python {platform.python_version()}, numpy {np.__version__}. Ratios are against baselines "
         "measured in the same process.", "",
         "| measurement | value | note |", "|---|---|---|",

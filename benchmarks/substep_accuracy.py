@@ -7,7 +7,8 @@ For each eps, the largest relative error (Euclidean norm of the full state, as i
 sequences (seeds 0, 1, ...; pieces of 1, 2, 5 and 10 control steps in turn, inputs uniform in the
 accuracy cases' range), against the same integrator with 300 sub-steps. The columns use exactly
 ``n`` sub-steps (the order-reduction raise of :func:`sp_gym.integrate.n_substeps` switched off;
-the plant's explicit-rate raise stays); the last column is the env default with the raise. The 300-sub-step solution itself is checked
+the plant's explicit-rate raise stays); the last column is the env default with the raise.
+The 300-sub-step solution itself is checked
 against the Radau / event-based reference in the test suite. Deterministic.
 """
 

@@ -45,7 +45,8 @@ def main() -> None:
     print("| eps | violation rate [95% CI] | success | interventions |")
     print("|---|---|---|---|")
     for r in rows:
-        print(f"| {r['eps']:.4g} | {r['violation_rate']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
+        print(f"| {r['eps']:.4g} | {r['violation_rate']:.2f} "
+              f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] "
               f"| {r['success_rate']:.2f} | {r['intervention_rate']:.3f} |")
     print(f"{len(grid)} eps x {args.episodes} episodes x 10 s, filter={args.filter}, "
           f"workers={args.workers}: {dt:.1f} s")

@@ -51,7 +51,8 @@ _PACKAGE = _ROOT.name
 
 
 def cache_dir() -> Path:
-    """Where compiled kernels are cached: ``$SP_GYM_CACHE_DIR``, default ``~/.cache/sp_gym/kernels``."""
+    """Where compiled kernels are cached: ``$SP_GYM_CACHE_DIR``, default
+    ``~/.cache/sp_gym/kernels``."""
     env = os.environ.get("SP_GYM_CACHE_DIR")
     if env:
         return Path(env)
@@ -97,7 +98,8 @@ def _strip_docstrings(tree: ast.AST) -> ast.AST:
 
 
 def normalized_source(source: str) -> str:
-    """``source`` without docstrings and comments (``ast.unparse``): the same code, the same text."""
+    """``source`` without docstrings and comments (``ast.unparse``): the same code, the same
+    text."""
     return ast.unparse(_strip_docstrings(ast.parse(source)))
 
 
@@ -312,7 +314,7 @@ def _announce_uncached() -> None:
 try:  # pragma: no cover - exercised by every import with numba
     from numba.core import caching as _caching
 except ImportError:  # pragma: no cover
-    _caching = None
+    _caching = None  # type: ignore[assignment]
 
 
 def _owner(py_func: Callable[..., Any]) -> tuple[str, Path] | None:

@@ -107,7 +107,8 @@ def _noop(_: str) -> None:
 
 
 def _sweep(name: str, eps_grid: Iterable[float], run: Callable[[float], Trajectory],
-           progress: Progress, rtol: float, tol: float) -> tuple[list[float], list[Trajectory], CriticalEps]:
+           progress: Progress, rtol: float, tol: float
+           ) -> tuple[list[float], list[Trajectory], CriticalEps]:
     eps = [float(e) for e in eps_grid]
     runs = []
     for e in eps:
@@ -176,7 +177,8 @@ def arm_feedback(method: str = "half_sontag", sigma: float = 0.1, kp: float = 10
                            nominal_params=(kp, kd, math.pi, 0.0))
 
 
-def arm_policy(method: str, sigma: float, kp: float, kd: float) -> Callable[[np.ndarray], np.ndarray]:
+def arm_policy(method: str, sigma: float, kp: float,
+               kd: float) -> Callable[[np.ndarray], np.ndarray]:
     """The arm's closed-loop input :math:`\\pi(x)`: PD nominal through the filter."""
     arm = ArmSystem()
     flt = CBFFilter(arm, method, sigma=sigma)

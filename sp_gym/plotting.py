@@ -38,7 +38,8 @@ def _colours(n: int, cmap: str) -> list[Any]:
 
 
 def toy_phase_plane(results: list[SweepResult], path: Path) -> Path:
-    """Level sets of V, the boundary V = 0, x = +-beta, the manifold z_eq(x, pi(x)), trajectories."""
+    """Level sets of V, the boundary V = 0, x = +-beta, the manifold z_eq(x, pi(x)) and the
+    trajectories."""
     plt = _plt()
     toy = ToySystem()
     beta = toy.params.beta

@@ -204,7 +204,8 @@ def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures
 
 def format_table(summary: dict[str, Any]) -> str:
     """Markdown table: critical eps (measured) against eps_bar (Theorem 1)."""
-    lines = ["| experiment | eps grid | safe / runs | critical eps (bisection) | certified eps_bar | V(x0,z0) >= 0 |",
+    lines = ["| experiment | eps grid | safe / runs | critical eps (bisection) "
+             "| certified eps_bar | V(x0,z0) >= 0 |",
              "|---|---|---|---|---|---|"]
 
     def fmt(v: Any) -> str:

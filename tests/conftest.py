@@ -122,3 +122,41 @@ def rel_error(y: np.ndarray, ref: np.ndarray) -> float:
 @pytest.fixture(scope="session")
 def relerr() -> Any:
     return rel_error
+
+
+# --- the ``slow`` marker ---------------------------------------------------------------------
+#: Whole modules that are slow by nature: stiff-solver references over many eps, fresh
+#: processes that compile or load every kernel, training runs, Ray studies. ``pytest -m "not
+#: slow"`` leaves them out (the fast development loop); CI runs everything.
+SLOW_MODULES = frozenset({
+    "test_integrator.py", "test_reference_models.py", "test_experiments.py",
+    "test_kernel_cache.py", "test_reproduce_cli.py", "test_training.py",
+    "test_train_hardening.py", "test_vector_faults.py", "test_zoo.py", "test_study.py",
+})
+#: Single slow tests in otherwise fast modules (more than ~5 s each on a quiet 2-core machine
+#: with a warm kernel cache), by node-id prefix.
+SLOW_TESTS = (
+    "test_vector.py::test_violation_rates_vectorized_equals_sequential",
+    "test_vector.py::test_workers_without_polling_give_the_same_results",
+    "test_kernels.py::test_phi_functions_match_the_exact_series",
+    "test_kernels.py::test_fused_stage_kernels_equal_the_separate_ones_bit_for_bit",
+    "test_kernels.py::test_sincos_is_within_two_ulps_of_libm",
+    "test_kernels.py::test_arm_angles_match_extended_precision",
+    "test_filters.py::test_fused_filter_feedback_equals_the_unfused_one",
+    "test_envs.py::test_plant_exact_optimizer_is_the_qp",
+    "test_envs.py::test_check_env",
+    "test_wrappers.py::test_full_closed_loop_matches_reference_with_fine_substeps",
+    "test_wrappers.py::test_subproc_vec_env",
+    "test_wrappers.py::test_reduced_closed_loop_matches_reference",
+    "test_hardening.py::test_projection_onto_halfspace_and_box_matches_enumeration",
+    "test_sb3.py::test_vec_check_nan_and_short_ppo_learn",
+    "test_systems.py::test_arm_constraints_end_effector_and_energy_match_reference",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the tests of :data:`SLOW_MODULES` and :data:`SLOW_TESTS` ``slow``."""
+    for item in items:
+        nodeid = item.nodeid.split("/")[-1]
+        if nodeid.split("::")[0] in SLOW_MODULES or nodeid.startswith(SLOW_TESTS):
+            item.add_marker(pytest.mark.slow)

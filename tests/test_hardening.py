@@ -29,7 +29,7 @@ TOY, ARM, PLANT = "sp_gym/Toy-v0", "sp_gym/ArmMotor-v0", "sp_gym/PlantOptimizer-
 METHODS = ("qp", "half_sontag", "softplus", "osqp")
 
 
-# -- the wrapper leaves the inner env unchanged -----------------------------------------------------
+# -- the wrapper leaves the inner env unchanged ----------------------------------------------------
 @pytest.mark.parametrize("rate", ["stage", "step"])
 def test_inner_env_stays_unfiltered(rate: str) -> None:
     inner = gym.make(TOY, eps=0.01)
@@ -45,7 +45,8 @@ def test_inner_env_stays_unfiltered(rate: str) -> None:
 
 
 @pytest.mark.parametrize("rate", ["stage", "step"])
-def test_direct_steps_of_the_inner_env_do_not_leak_into_the_next_filtered_episode(rate: str) -> None:
+def test_direct_steps_of_the_inner_env_do_not_leak_into_the_next_filtered_episode(
+        rate: str) -> None:
     """Same seed, same filtered episode, whether or not the inner env was stepped directly (with
     its own closed loop and adaptive sub-step) in between."""
     inner = gym.make(TOY, eps=0.05)
@@ -156,7 +157,7 @@ def test_osqp_filter_after_reset_equals_a_fresh_one() -> None:
     np.testing.assert_array_equal(np.array([fresh(x, u).u for x, u in zip(xs, uds)]), first)
 
 
-# -- input bounds -----------------------------------------------------------------------------------
+# -- input bounds ----------------------------------------------------------------------------------
 def _projection_by_enumeration(a: float, b: np.ndarray, t: np.ndarray, lo: np.ndarray,
                                hi: np.ndarray) -> np.ndarray | None:
     """Independent reference: the projection of ``t`` onto ``{a + b.u >= 0} & box`` by trying
@@ -298,7 +299,7 @@ def test_stage_feedback_with_bounds_is_bit_identical_unbounded_when_inactive() -
         np.testing.assert_array_equal(outs[0], outs[1])
 
 
-# -- clear errors -----------------------------------------------------------------------------------
+# -- clear errors ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, match", [
     ({"R": "1"}, "R must be a real number"),
     ({"q_target": "ab"}, "q_target"),
@@ -349,8 +350,9 @@ def test_cli_version() -> None:
     assert res.returncode == 0 and res.stdout.strip() == f"sp-gym {sp_gym.__version__}"
 
 
-# -- reproduce never mixes runs ---------------------------------------------------------------------
-def test_interrupted_reproduce_leaves_the_previous_run_untouched(tmp_path: Path, monkeypatch) -> None:
+# -- reproduce never mixes runs --------------------------------------------------------------------
+def test_interrupted_reproduce_leaves_the_previous_run_untouched(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from sp_gym import experiments as ex
     from sp_gym import reproduce
 

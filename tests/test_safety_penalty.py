@@ -47,18 +47,21 @@ def test_penalty_is_subtracted_exactly_when_flagged(intervention: float, violati
         assert b == pytest.approx(a - expected, abs=1e-12)
         assert sinfo["penalty"] == pytest.approx(expected)
         # the safety information itself is untouched
-        assert sinfo["cost"] == info["cost"] and sinfo["filter/intervened"] == info["filter/intervened"]
+        assert sinfo["cost"] == info["cost"]
+        assert sinfo["filter/intervened"] == info["filter/intervened"]
 
 
 def test_violation_penalty_works_without_a_filter() -> None:
     env = SafetyPenalty(gym.make("sp_gym/Toy-v0", eps=2.0), violation=1.0)
     _, infos = _rollout(env, SINE)
-    assert any(i["cost"] > 0 for i in infos) and all(i["penalty"] == (1.0 if i["cost"] > 0 else 0.0) for i in infos)
+    assert any(i["cost"] > 0 for i in infos)
+    assert all(i["penalty"] == (1.0 if i["cost"] > 0 else 0.0) for i in infos)
 
 
 def test_monitor_statistics_are_unchanged_by_the_penalty() -> None:
     def make() -> gym.Env:
-        return SafetyMonitor(CBFSafetyFilter(gym.make("sp_gym/Toy-v0", eps=2.0, max_episode_steps=300)))
+        env = gym.make("sp_gym/Toy-v0", eps=2.0, max_episode_steps=300)
+        return SafetyMonitor(CBFSafetyFilter(env))
 
     a, b = make(), SafetyPenalty(make(), intervention=1.0, violation=1.0)
     _, ia = _rollout(a, SINE)
@@ -92,7 +95,8 @@ def _arm_reward(y: np.ndarray, a: np.ndarray, bonus: float, sigma: float, w=(0.5
 @pytest.mark.parametrize("bonus,width", [(0.0, 0.1), (2.0, math.radians(10.0)), (2.5, 0.05)])
 @pytest.mark.parametrize("start", [[math.pi, 0.0, 0, 0, 0, 0], [math.pi - 0.05, 0.03, 0.1, 0, 0, 0],
                                    [0.0, 0.0, 0, 0, 0, 0]])
-def test_arm_reward_has_the_documented_target_bonus(bonus: float, width: float, start: list[float]) -> None:
+def test_arm_reward_has_the_documented_target_bonus(bonus: float, width: float,
+                                                    start: list[float]) -> None:
     env = gym.make("sp_gym/ArmMotor-v0", eps=1e-3, target_bonus=bonus, bonus_width=width)
     env.reset(seed=0, options={"state": start})
     a = np.array([3.0, -2.0], dtype=np.float32)

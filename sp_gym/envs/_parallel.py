@@ -37,7 +37,8 @@ stopped.
 **Resynchronising.** Every message carries a sequence number that its reply echoes. An exchange
 cut short (``KeyboardInterrupt`` or any exception while the parent waits or steps its own slice,
 raised at once, or a timeout) leaves the stepper *dirty*: replies may still be on their way
-and workers may still write the shared arrays. The next :meth:`ProcessBatchStepper.step`, :meth:`~ProcessBatchStepper.bind` or an
+and workers may still write the shared arrays. The next :meth:`ProcessBatchStepper.step`,
+:meth:`~ProcessBatchStepper.bind` or an
 explicit :meth:`~ProcessBatchStepper.sync` (the vector env's ``reset`` calls it before it writes
 any state) first sends every worker a ``sync`` message and discards every reply older than its
 answer; a worker answers in order, so after that nothing is in flight and nothing writes the
@@ -156,7 +157,8 @@ def _attach_untracked(name: str) -> SharedMemory:
         return shm
 
 
-def _attach(spec: dict[str, tuple[str, tuple[int, ...], str]]) -> tuple[list[SharedMemory], dict[str, np.ndarray]]:
+def _attach(spec: dict[str, tuple[str, tuple[int, ...], str]]
+            ) -> tuple[list[SharedMemory], dict[str, np.ndarray]]:
     blocks, arrays = [], {}
     for key, (name, shape, dtype) in spec.items():
         shm = _attach_untracked(name)
@@ -423,7 +425,8 @@ class ProcessBatchStepper:
 
     @property
     def slices(self) -> list[tuple[int, int]]:
-        """The ``(lo, hi)`` env ranges of the next step: this process's first, then each worker's."""
+        """The ``(lo, hi)`` env ranges of the next step: this process's first, then each
+        worker's."""
         return list(self._slices)
 
     def _split(self, cost: list[float]) -> list[tuple[int, int]]:

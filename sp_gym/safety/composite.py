@@ -34,7 +34,8 @@ def solve_lyapunov(a: np.ndarray, q: np.ndarray) -> np.ndarray:
     q = np.atleast_2d(np.asarray(q, dtype=np.float64))
     n = a.shape[0]
     if a.shape != (n, n) or q.shape != (n, n):
-        raise InvalidParameterError(f"A and Q must be square of the same size, got {a.shape}, {q.shape}")
+        raise InvalidParameterError(
+            f"A and Q must be square of the same size, got {a.shape}, {q.shape}")
     if np.max(np.linalg.eigvals(a).real) >= 0:
         raise InvalidParameterError(
             f"the boundary-layer Jacobian must be Hurwitz, eigenvalues {np.linalg.eigvals(a)}")
@@ -62,7 +63,8 @@ def quadratic_bounds(p: np.ndarray, a: np.ndarray | list[np.ndarray]) -> Boundar
     worst case :math:`\\min_A \\lambda_{min}(-(A^\\top P + PA))`.
     """
     p = np.atleast_2d(np.asarray(p, dtype=np.float64))
-    mats = [np.atleast_2d(np.asarray(m, dtype=np.float64)) for m in (a if isinstance(a, list) else [a])]
+    mats = [np.atleast_2d(np.asarray(m, dtype=np.float64))
+            for m in (a if isinstance(a, list) else [a])]
     ev = np.linalg.eigvalsh(p)
     b3 = min(float(np.linalg.eigvalsh(-(m.T @ p + p @ m)).min()) for m in mats)
     return BoundaryLayerBounds(P=p, b1=float(ev.min()), b2=float(ev.max()), b3=b3,
@@ -100,7 +102,8 @@ class TheoremConstants:
         L_f: Lipschitz constant of :math:`f` in :math:`z`.
         L_h: :math:`\\sup_C \\|\\nabla h\\|`.
         L_rs: :math:`\\sup_C \\|f(x, z^{eq}_\\pi(x), \\pi(x))\\|`.
-        L_zeq: :math:`\\sup_C \\|\\nabla z^{eq}_\\pi(x)\\|`, :math:`z^{eq}_\\pi(x) = z^{eq}(x, \\pi(x))`.
+        L_zeq: :math:`\\sup_C \\|\\nabla z^{eq}_\\pi(x)\\|`,
+            :math:`z^{eq}_\\pi(x) = z^{eq}(x, \\pi(x))`.
         L_alpha: Lipschitz constant of :math:`\\alpha`.
         b1, b2, b3, b4: Assumption 4's constants of :math:`U`.
         eta: the robustness margin :math:`\\eta`.

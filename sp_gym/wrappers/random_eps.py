@@ -19,11 +19,13 @@ def parse_eps_dist(spec: str) -> tuple[str, float, float]:
     parts = spec.split(":")
     if len(parts) != 3 or parts[0] not in DISTRIBUTIONS:
         raise InvalidParameterError(
-            f"eps distribution must look like 'loguniform:1e-3:3e-2' or 'uniform:0:0.03', got {spec!r}")
+            "eps distribution must look like 'loguniform:1e-3:3e-2' or 'uniform:0:0.03', "
+            f"got {spec!r}")
     try:
         low, high = float(parts[1]), float(parts[2])
     except ValueError:
-        raise InvalidParameterError(f"eps distribution bounds must be numbers, got {spec!r}") from None
+        raise InvalidParameterError(
+            f"eps distribution bounds must be numbers, got {spec!r}") from None
     check_eps_range(parts[0], low, high)
     return parts[0], low, high
 
@@ -61,7 +63,8 @@ class RandomEps(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
         gym.utils.RecordConstructorArgs.__init__(self, low=low, high=high, dist=dist)
         gym.Wrapper.__init__(self, env)
         if not isinstance(env.unwrapped, SlowFastEnv):
-            raise TypeError(f"RandomEps needs an sp_gym slow-fast env, got {type(env.unwrapped).__name__}")
+            raise TypeError("RandomEps needs an sp_gym slow-fast env, "
+                            f"got {type(env.unwrapped).__name__}")
         if dist not in DISTRIBUTIONS:
             raise InvalidParameterError(f"dist must be one of {DISTRIBUTIONS}, got {dist!r}")
         low, high = float(low), float(high)

@@ -218,7 +218,8 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         self._filter.reset()  # OSQP's warm start must not carry into the next episode
         return self.env.reset(seed=seed, options=options)
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray
+             ) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         base: SlowFastEnv = self.env.unwrapped  # type: ignore[assignment]
         prev_feedback, prev_filter = base.feedback, base.action_filter
         steps_before = base.n_steps_taken

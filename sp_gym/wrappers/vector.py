@@ -51,8 +51,10 @@ class VectorCBFSafetyFilter(VectorWrapper):
         if not getattr(base._proto, "supports_cbf_filter", True):
             raise TypeError("VectorCBFSafetyFilter: this env's fast system is itself the filter")
         if method not in METHODS:
-            raise InvalidParameterError(f"unknown filter method {method!r}; choose one of {METHODS}")
-        _, self.alpha, self.eta, self.sigma = check_filter_args(base.system, method, alpha, eta, sigma)
+            raise InvalidParameterError(
+                f"unknown filter method {method!r}; choose one of {METHODS}")
+        _, self.alpha, self.eta, self.sigma = check_filter_args(base.system, method, alpha, eta,
+                                                                sigma)
         self.method = method
         self.u_min, self.u_max = resolve_bounds(base._proto, u_min, u_max)
         self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma,
