@@ -192,7 +192,7 @@ def sample_arm_safe_set(n: int, seed: int) -> np.ndarray:
     prm = arm.params
     rng = np.random.default_rng(seed)
     g = prm.hocbf_gamma
-    out = []
+    out: list[np.ndarray] = []
     while len(out) < n:
         q1 = rng.uniform(prm.q_min[0], prm.q_max[0], 4 * n)
         q2 = rng.uniform(prm.q_min[1], prm.q_max[1], 4 * n)

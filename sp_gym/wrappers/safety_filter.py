@@ -172,7 +172,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
         compiled_barrier = barrier is not None and is_compiled(barrier)
         if barrier is not None and not compiled_barrier:
             check_barrier(barrier, system, base.x)
-        if compiled_barrier:
+        if barrier is not None and compiled_barrier:
             grad = np.zeros(system.n_x)
             barrier(base.x, system.p, grad)  # raises on a wrong signature
         self._filter: CBFFilter | OSQPFilter
