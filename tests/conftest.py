@@ -133,30 +133,48 @@ SLOW_MODULES = frozenset({
     "test_kernel_cache.py", "test_reproduce_cli.py", "test_training.py",
     "test_train_hardening.py", "test_vector_faults.py", "test_zoo.py", "test_study.py",
 })
-#: Single slow tests in otherwise fast modules (more than ~5 s each on a quiet 2-core machine
-#: with a warm kernel cache), by node-id prefix.
-SLOW_TESTS = (
+#: Single slow tests in otherwise fast modules (several seconds each with a warm kernel cache:
+#: stiff-solver references, worker processes, subprocesses, OSQP sweeps, rendering), as
+#: ``module::function`` (every parametrisation of the function).
+SLOW_TESTS = frozenset({
     "test_vector.py::test_violation_rates_vectorized_equals_sequential",
     "test_vector.py::test_workers_without_polling_give_the_same_results",
+    "test_vector.py::test_an_unclosed_vector_env_with_workers_exits_quietly",
+    "test_vector.py::test_workers_split_the_batch_and_close_frees_shared_memory",
+    "test_vector.py::test_violation_rates_with_workers_match_one_process",
+    "test_vector.py::test_workers_give_identical_results_with_filter_monitor_and_autoreset",
+    "test_vector.py::test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it",
+    "test_vector.py::test_a_dead_worker_raises_a_clear_error",
+    "test_arm_lanes.py::test_vector_env_rollouts_are_identical_with_and_without_lanes",
     "test_kernels.py::test_phi_functions_match_the_exact_series",
     "test_kernels.py::test_fused_stage_kernels_equal_the_separate_ones_bit_for_bit",
     "test_kernels.py::test_sincos_is_within_two_ulps_of_libm",
     "test_kernels.py::test_arm_angles_match_extended_precision",
     "test_filters.py::test_fused_filter_feedback_equals_the_unfused_one",
+    "test_filters.py::test_osqp_random_box_feasible_or_least_violating",
+    "test_filters.py::test_osqp_components_and_box_equal_brute_force",
     "test_envs.py::test_plant_exact_optimizer_is_the_qp",
     "test_envs.py::test_check_env",
+    "test_envs.py::test_min_margin_is_taken_over_the_stages_of_the_step",
+    "test_envs.py::test_rgb_array_render",
     "test_wrappers.py::test_full_closed_loop_matches_reference_with_fine_substeps",
+    "test_wrappers.py::test_full_closed_loop_converges_to_reference_with_the_tolerance",
     "test_wrappers.py::test_subproc_vec_env",
     "test_wrappers.py::test_reduced_closed_loop_matches_reference",
     "test_hardening.py::test_projection_onto_halfspace_and_box_matches_enumeration",
+    "test_hardening.py::test_cli_bad_input_is_one_line_without_traceback",
     "test_sb3.py::test_vec_check_nan_and_short_ppo_learn",
+    "test_sb3.py::test_train_native_and_dummy_train_the_same_model",
+    "test_sb3.py::test_workers_give_the_same_transitions",
+    "test_sb3.py::test_module_imports_without_sb3",
     "test_systems.py::test_arm_constraints_end_effector_and_energy_match_reference",
-)
+})
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Mark the tests of :data:`SLOW_MODULES` and :data:`SLOW_TESTS` ``slow``."""
     for item in items:
-        nodeid = item.nodeid.split("/")[-1]
-        if nodeid.split("::")[0] in SLOW_MODULES or nodeid.startswith(SLOW_TESTS):
+        module = item.path.name
+        name = f"{module}::{getattr(item, 'originalname', None) or item.name}"
+        if module in SLOW_MODULES or name in SLOW_TESTS:
             item.add_marker(pytest.mark.slow)
