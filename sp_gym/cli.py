@@ -93,6 +93,51 @@ def _passthrough(name: str, argv: Sequence[str]) -> int:
         raise
 
 
+def _study(args: argparse.Namespace) -> int:
+    """``sp-gym study run`` / ``sp-gym study report`` (:mod:`sp_gym.study`)."""
+    try:
+        if args.study_command == "run":
+            from sp_gym.study.runner import RayMissingError, main_run
+
+            try:
+                return main_run(args.study, args.out, args.address, args.max_concurrent,
+                                args.max_failures)
+            except RayMissingError as err:
+                raise UsageError(str(err)) from None
+        from sp_gym.study.report import write_report
+
+        write_report(args.dir)
+        return 0
+    except ModuleNotFoundError as err:
+        if err.name and err.name.split(".")[0] in ("stable_baselines3", "torch", "yaml"):
+            raise UsageError(f"sp-gym study needs the train extra ({err.name} is missing): "
+                             "pip install -c constraints.txt -e '.[train,distributed]'") from None
+        raise
+
+
+def _add_study_parser(sub: argparse._SubParsersAction) -> None:
+    st = sub.add_parser("study", help="run a study (seeds x filters x eps) on Ray, or rebuild "
+                                      "its report")
+    ss = st.add_subparsers(dest="study_command", required=True)
+    run = ss.add_parser("run", help="train and evaluate every trial of STUDY.yaml (resumes DIR)")
+    run.add_argument("study", help="study yaml (e.g. studies/arm_filters.yaml)")
+    run.add_argument("--out", required=True, help="study directory (resumed if it exists)")
+    run.add_argument("--address", default=None,
+                     help="join a Ray cluster: auto or ray://HOST:PORT (default: start a local "
+                          "Ray inside the command)")
+    run.add_argument("--max-concurrent", type=_positive_int, default=None,
+                     help="most trials at once (default: the CPUs Ray has; a local Ray gets "
+                          "this many CPUs)")
+    run.add_argument("--max-failures", type=int, default=None,
+                     help="retries of a trial whose worker dies (default: the study's "
+                          "max_failures, 2)")
+    run.set_defaults(func=_study)
+    rep = ss.add_parser("report", help="rebuild study.csv, report.md and violation_rate.png "
+                                       "from DIR's trial directories")
+    rep.add_argument("dir", help="study directory")
+    rep.set_defaults(func=_study)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from sp_gym import __version__
 
@@ -111,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="reproduce_out", help="output directory (default: reproduce_out)")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     rp.set_defaults(func=_reproduce)
+    _add_study_parser(sub)
     for name in _PASSTHROUGH:
         sub.add_parser(name, add_help=False,
                        help=f"{_PASSTHROUGH_HELP[name]} (sp-gym {name} --help: its arguments)")
