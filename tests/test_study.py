@@ -1,0 +1,236 @@
+"""Tests of ``sp-gym study`` (:mod:`sp_gym.study`): the study file's validation and crossing,
+and a tiny study (2 seeds x 2 training filters on ``sp_gym/Toy-v0``, 2 eval ``eps`` x 2 episodes,
+tiny PPO) run by the command on a local Ray with 2 CPUs, during which one trial's worker process
+is killed (SIGKILL) after its first training checkpoint: the study directory's files and rows,
+the killed trial retried and resumed from its checkpoint, a second run that reruns nothing,
+``sp-gym study report`` rebuilding the same files, a changed study refused on the same
+directory, and the one-line message without Ray.
+
+The study runs in a subprocess (``python -m sp_gym.cli``: the exit status, stdout and a worker
+process to kill are those of the real command). Needs ``ray`` (the ``distributed`` extra).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from sp_gym import cli
+from sp_gym.study import StudyError, load_study, parse_study
+from sp_gym.study.trial import check_trial_dir
+
+pytest.importorskip("ray")
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_HP = {"n_envs": 2, "n_steps": 50, "batch_size": 50, "n_epochs": 2,
+           "policy_kwargs": "dict(net_arch=[16, 16], log_std_init=-1.0)"}
+STEPS = 2000
+TINY: dict[str, Any] = {
+    "env": "sp_gym/Toy-v0", "algo": "ppo", "seeds": [0, 1],
+    "train": {"eps": 0.05, "filter": ["qp", "none"], "timesteps": STEPS,
+              "checkpoint_freq": 100, "eval_freq": 0, "eval_episodes": 1,
+              "hyperparams": TINY_HP},
+    "eval": {"eps_grid": "0.01,0.1", "episodes": 2, "filter": ["qp", "none"]},
+}
+IDS = sorted(f"ppo_{f}_eps0.05_s{s}" for f in ("qp", "none") for s in (0, 1))
+KILLED = "ppo_qp_eps0.05_s0"
+
+
+def write_study(path: Path, data: dict[str, Any]) -> Path:
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def sp_gym_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "sp_gym.cli", *args]
+
+
+def env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+
+
+# ---------------------------------------------------------------------------------------------
+# The study file
+# ---------------------------------------------------------------------------------------------
+
+def test_crossing_ids_and_overrides(tmp_path: Path) -> None:
+    data = {**TINY, "seeds": [3, 1, 2], "train": {**TINY["train"], "eps": [0.01, 0.05]}}
+    study = load_study(write_study(tmp_path / "s.yaml", data))
+    assert len(study.trials) == 3 * 2 * 2
+    ids = [t.id for t in study.trials]
+    assert len(set(ids)) == len(ids)
+    assert ids[:3] == ["ppo_qp_eps0.01_s3", "ppo_qp_eps0.01_s1", "ppo_qp_eps0.01_s2"]
+    shipped = yaml.safe_load((ROOT / "sp_gym/training/hyperparams/ppo.yaml").read_text())
+    hp = study.trials[0].hyperparams
+    assert hp["n_steps"] == 50 and hp["gamma"] == shipped["sp_gym/Toy-v0"]["gamma"]
+    argv = study.trials[0].train_argv(tmp_path / "t", tmp_path / "hp.yaml")
+    assert argv[argv.index("--seed") + 1] == "3" and argv[argv.index("--filter") + 1] == "qp"
+    # eval.filter defaults to the training filter and none
+    d2 = {**TINY, "eval": {"eps_grid": "0.01,0.1", "episodes": 2}}
+    t = parse_study(d2).trials
+    assert {tr.filter: tr.eval_filters for tr in t} == {"qp": ("qp", "none"),
+                                                        "none": ("none",)}
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"trian": {}}, "unknown key 'trian'; did you mean 'train'?"),
+    ({"train": {**TINY["train"], "filter": ["qp", "sontag"]}}, "train.filter: unknown filter"),
+    ({"train": {**TINY["train"], "timesteps": 0}}, "train.timesteps: expected an integer >= 1"),
+    ({"train": {**TINY["train"], "timestep": 5}}, "did you mean 'timesteps'?"),
+    ({"eval": {**TINY["eval"], "eps_grid": "0.1:x:3"}}, "eval.eps_grid"),
+    ({"seeds": [0, 0]}, "seeds: repeated values"),
+    ({"env": "ArmMotor-v0"}, "did you mean --env sp_gym/ArmMotor-v0"),
+    ({"algo": "dqn"}, "algo: unknown algo 'dqn'"),
+])
+def test_bad_study_names_key(change: dict[str, Any], message: str) -> None:
+    with pytest.raises(StudyError, match=message.replace("?", r"\?").replace(".", r"\.")):
+        parse_study({**TINY, **change})
+
+
+def test_missing_key() -> None:
+    with pytest.raises(StudyError, match="missing key 'seeds'"):
+        parse_study({k: v for k, v in TINY.items() if k != "seeds"})
+
+
+def test_trial_dir_with_other_settings_is_refused(tmp_path: Path) -> None:
+    a = parse_study(TINY).trials[0]
+    b = parse_study({**TINY, "train": {**TINY["train"], "timesteps": 5}}).trials[0]
+    tdir = tmp_path / "trials" / a.id
+    tdir.mkdir(parents=True)
+    (tdir / "trial.json").write_text(json.dumps(a.to_json()))
+    check_trial_dir(a, tdir)
+    with pytest.raises(StudyError, match=r"was run with other settings \(timesteps differ\)"):
+        check_trial_dir(b, tdir)
+
+
+def test_without_ray_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                              capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    study = write_study(tmp_path / "s.yaml", TINY)
+    assert cli.main(["study", "run", str(study), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("sp-gym: error: sp-gym study run needs Ray, which is not installed: "
+                   "pip install -c constraints.txt -e '.[distributed]'")
+
+
+# ---------------------------------------------------------------------------------------------
+# A tiny study on a local Ray, one worker killed
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def study_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """Run the tiny study; SIGKILL the worker of ``KILLED`` once it has a complete checkpoint
+    (two checkpoint files: the newest may be half-written, the older one is complete)."""
+    base = tmp_path_factory.mktemp("study")
+    study, out = write_study(base / "tiny.yaml", TINY), base / "out"
+    proc = subprocess.Popen(sp_gym_cmd("study", "run", str(study), "--out", str(out),
+                                       "--max-concurrent", "2"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env(), cwd=base)
+    tdir = out / "trials" / KILLED
+    killed = None
+    deadline = time.time() + 400
+    while killed is None and proc.poll() is None and time.time() < deadline:
+        ckpts = list((tdir / "checkpoints").glob("model_*_steps.zip"))
+        if len(ckpts) >= 2 and (tdir / "running.json").is_file() and not (tdir / "model.zip").exists():
+            pid = json.loads((tdir / "running.json").read_text())["pid"]
+            os.kill(pid, signal.SIGKILL)
+            killed = {"pid": pid, "checkpoints": len(ckpts)}
+        time.sleep(0.05)
+    stdout, _ = proc.communicate(timeout=600)
+    return {"out": out, "study": study, "rc": proc.returncode, "stdout": stdout,
+            "killed": killed, "base": base}
+
+
+def read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_study_directory(study_run: dict[str, Any]) -> None:
+    out, stdout = study_run["out"], study_run["stdout"]
+    assert study_run["rc"] == 0, stdout
+    assert sorted(p.name for p in (out / "trials").iterdir()) == IDS
+    for name in ("study.csv", "report.md", "violation_rate.png", "study.yaml"):
+        assert (out / name).is_file(), name
+    rows = read_csv(out / "study.csv")
+    assert len(rows) == 4 * 2 * 2  # trials x eval filters x eval eps
+    for tid in IDS:
+        tdir = out / "trials" / tid
+        assert (tdir / "done").is_file() and (tdir / "model.zip").is_file()
+        assert json.loads((tdir / "config.json").read_text())["num_timesteps"] >= STEPS
+        mine = [r for r in rows if r["trial"] == tid]
+        ev = read_csv(tdir / "eval.csv")
+        assert [(r["eval_filter"], float(r["eps"]), r["violations"], r["ci_high"])
+                for r in mine] == sorted((r["filter"], float(r["eps"]), r["violations"],
+                                          r["ci_high"]) for r in ev)
+        t = json.loads((tdir / "trial.json").read_text())
+        assert {r["seed"] for r in mine} == {str(t["seed"])}
+        assert {r["train_filter"] for r in mine} == {t["filter"]}
+    # progress: a start and a done line per trial, with a running count
+    assert sum(line.startswith("[start ") for line in stdout.splitlines()) >= 4
+    assert [line.split()[1].rstrip("]") for line in stdout.splitlines()
+            if line.startswith("[done ")] == ["1/4", "2/4", "3/4", "4/4"]
+    report = (out / "report.md").read_text()
+    assert "## ppo, trained with filter `qp` at eps 0.05" in report
+    assert "## ppo, trained with filter `none` at eps 0.05" in report
+
+
+def test_killed_trial_resumed_from_checkpoint(study_run: dict[str, Any]) -> None:
+    assert study_run["killed"] is not None, "the trial finished before it could be killed"
+    tdir = study_run["out"] / "trials" / KILLED
+    config = json.loads((tdir / "config.json").read_text())
+    assert "resumed_from" in config and "checkpoints/model_" in config["resumed_from"]
+    done = json.loads((tdir / "done").read_text())
+    assert done["resumed"] is True
+    assert f"{KILLED} in" in study_run["stdout"] and "(resumed from a checkpoint)" in \
+        study_run["stdout"]
+    # the earlier progress rows were kept aside by train --resume
+    assert (tdir / "progress.csv.1").is_file()
+
+
+def test_second_run_reruns_nothing(study_run: dict[str, Any]) -> None:
+    out = study_run["out"]
+    before = {p: p.stat().st_mtime_ns for p in (out / "trials").rglob("*") if p.is_file()}
+    res = subprocess.run(sp_gym_cmd("study", "run", str(study_run["study"]), "--out", str(out)),
+                         capture_output=True, text=True, env=env(), timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "4 trials, 4 already done, 0 to run" in res.stdout
+    assert "[start" not in res.stdout
+    after = {p: p.stat().st_mtime_ns for p in (out / "trials").rglob("*") if p.is_file()}
+    assert after == before
+
+
+def test_report_rebuilds_same_files(study_run: dict[str, Any], tmp_path: Path) -> None:
+    out = study_run["out"]
+    csv_text, md = (out / "study.csv").read_text(), (out / "report.md").read_text()
+    copy = tmp_path / "copy"
+    import shutil
+
+    shutil.copytree(out / "trials", copy / "trials")  # the trial directories alone
+    assert cli.main(["study", "report", str(copy)]) == 0
+    assert (copy / "study.csv").read_text() == csv_text
+    assert (copy / "report.md").read_text() == md
+    assert (copy / "violation_rate.png").stat().st_size > 0
+
+
+def test_changed_study_refused_on_same_dir(study_run: dict[str, Any], tmp_path: Path) -> None:
+    changed = write_study(tmp_path / "c.yaml", {**TINY, "train": {**TINY["train"],
+                                                                 "timesteps": STEPS + 1}})
+    res = subprocess.run(sp_gym_cmd("study", "run", str(changed), "--out",
+                                    str(study_run["out"])),
+                         capture_output=True, text=True, env=env(), timeout=120)
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "was run with other settings (timesteps differ)" in lines[0]
