@@ -234,3 +234,75 @@ def test_changed_study_refused_on_same_dir(study_run: dict[str, Any], tmp_path: 
     assert res.returncode == 2
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "was run with other settings (timesteps differ)" in lines[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# A Ray cluster of two nodes on 127.0.0.1 (`ray start --head`, `ray start --address`)
+# ---------------------------------------------------------------------------------------------
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cluster_pids(temp_dir: Path, port: int) -> set[int]:
+    """The processes of the cluster started with ``temp_dir`` and ``port`` and their
+    descendants (only those: never ``ray stop``, which stops every Ray on the machine)."""
+    procs = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            procs[int(d.name)] = (ppid, cmd)
+    mine = {p for p, (_, cmd) in procs.items() if str(temp_dir) in cmd or f":{port} " in cmd
+            or cmd.endswith(f":{port}")}
+    grew = True
+    while grew:
+        kids = {p for p, (pp, _) in procs.items() if pp in mine} - mine
+        grew = bool(kids)
+        mine |= kids
+    return mine
+
+
+@pytest.mark.slow
+def test_two_node_cluster(tmp_path: Path) -> None:
+    """The tiny study (1 seed) on a head and a second node, each with 1 CPU: both nodes run a
+    trial, and the trial of the node without the driver comes back into ``--out``."""
+    ray_bin = str(Path(sys.executable).with_name("ray"))
+    port, temp = _free_port(), tmp_path / "ray"
+    common = ["--num-cpus=1", "--node-ip-address=127.0.0.1", "--disable-usage-stats"]
+    try:
+        subprocess.run([ray_bin, "start", "--head", f"--port={port}", f"--temp-dir={temp}",
+                        "--include-dashboard=false", *common], check=True, env=env(),
+                       capture_output=True, timeout=180)
+        subprocess.run([ray_bin, "start", f"--address=127.0.0.1:{port}", *common],
+                       check=True, env=env(), capture_output=True, timeout=180)
+        study = write_study(tmp_path / "s.yaml", {**TINY, "seeds": [0],
+                                                  "train": {**TINY["train"], "timesteps": 400}})
+        out = tmp_path / "out"
+        res = subprocess.run(sp_gym_cmd("study", "run", str(study), "--out", str(out),
+                                        "--address", f"127.0.0.1:{port}"),
+                             capture_output=True, text=True, env=env(), timeout=600)
+        assert res.returncode == 0, res.stdout + res.stderr
+        dones = [json.loads((out / "trials" / t / "done").read_text())
+                 for t in ("ppo_qp_eps0.05_s0", "ppo_none_eps0.05_s0")]
+        assert len({d["node"] for d in dones}) == 2  # one trial on each node
+        assert "shipped to" in res.stdout
+        assert len(read_csv(out / "study.csv")) == 2 * 2 * 2
+        for t in ("ppo_qp_eps0.05_s0", "ppo_none_eps0.05_s0"):
+            assert (out / "trials" / t / "model.zip").is_file()
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            # recomputed before each signal: a pid that exited is not signalled again
+            for pid in _cluster_pids(temp, port):
+                try:
+                    os.kill(pid, sig)
+                except ProcessLookupError:
+                    pass
+            time.sleep(3)

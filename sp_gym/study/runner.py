@@ -59,12 +59,12 @@ def trial_task(trial: Trial, out: str, driver_node: str | None,
     node = ray.get_runtime_context().get_node_id()
     t0 = time.time()
     if driver_node is not None and node == driver_node:
-        summary = run_trial(trial, Path(out) / "trials" / trial.id)
+        summary = run_trial(trial, Path(out) / "trials" / trial.id, node)
         return {"summary": summary, "node": node, "payload": None, "seconds": time.time() - t0}
     tdir = scratch_dir(Path(out), trial)
     if snapshot is not None and not (tdir / "checkpoints").is_dir():
         unpack(snapshot, tdir)
-    summary = run_trial(trial, tdir)
+    summary = run_trial(trial, tdir, node)
     return {"summary": summary, "node": node, "payload": pack(tdir),
             "seconds": time.time() - t0}
 
@@ -174,11 +174,11 @@ def _run_on_ray(ray: Any, pending: list[Trial], out: Path, address: str | None,
                     first = (str(cause).strip().splitlines() or [type(cause).__name__])[-1]
                     log(f"[failed] {t.id}: {first}")
                     continue
+                how = " (resumed from a checkpoint)" if result["summary"].get("resumed") else ""
                 if result["payload"] is not None:
                     unpack(result["payload"], out / "trials" / t.id)
+                    how += f" on node {result['node'][:8]}, shipped to {out}"
                 done += 1
-                s = result["summary"]
-                how = " (resumed from a checkpoint)" if s.get("resumed") else ""
                 log(f"[done {done}/{total}] {t.id} in {time.time() - t0:.0f} s{how}")
         return failed
     except KeyboardInterrupt:

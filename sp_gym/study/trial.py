@@ -101,8 +101,9 @@ def drop_torn_checkpoints(trial: Trial, tdir: Path) -> list[Path]:
     return dropped
 
 
-def run_trial(trial: Trial, tdir: Path) -> dict[str, Any]:
-    """Train and evaluate ``trial`` in ``tdir`` (resuming what is there); return a summary.
+def run_trial(trial: Trial, tdir: Path, node: str | None = None) -> dict[str, Any]:
+    """Train and evaluate ``trial`` in ``tdir`` (resuming what is there); return a summary
+    (also written to ``tdir/done``; ``node``: the Ray node id it ran on, recorded there).
 
     The output of both commands goes to ``tdir/trial.log`` (appended). Raises
     :class:`sp_gym.errors.SPGymError` where a command rejects its input.
@@ -136,6 +137,7 @@ def run_trial(trial: Trial, tdir: Path) -> dict[str, Any]:
         print(f"== sp-gym evaluate {' '.join(argv)}", flush=True)
         evaluate.evaluate(argv)
     summary = {"id": trial.id, "fingerprint": trial.fingerprint(), "host": socket.gethostname(),
+               "node": node,
                "resumed": resumed, "train_seconds": round(t1 - t0, 2),
                "eval_seconds": round(time.time() - t1, 2), "finished": time.time()}
     (tdir / RUNNING).unlink(missing_ok=True)
