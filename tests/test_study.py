@@ -306,3 +306,45 @@ def test_two_node_cluster(tmp_path: Path) -> None:
                 except ProcessLookupError:
                     pass
             time.sleep(3)
+
+
+def _session_pids(sid: int) -> set[int]:
+    pids = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[4]) == sid:
+                    pids.add(int(d.name))
+            except (OSError, ValueError, IndexError):
+                continue
+    return pids
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
+    """SIGINT to the command's process group (a terminal's Ctrl-C) after a trial's second
+    checkpoint: exit 130 with one message, no process of the command's session left (its local
+    Ray included); the same command again finishes the trial from its checkpoint."""
+    study = write_study(tmp_path / "s.yaml", {**TINY, "seeds": [0], "train": {
+        **TINY["train"], "filter": ["qp"]}})
+    out = tmp_path / "out"
+    cmd = sp_gym_cmd("study", "run", str(study), "--out", str(out))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env(), start_new_session=True)
+    tdir = out / "trials" / "ppo_qp_eps0.05_s0"
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if len(list((tdir / "checkpoints").glob("model_*_steps.zip"))) >= 2:
+            os.killpg(proc.pid, signal.SIGINT)
+            break
+        time.sleep(0.05)
+    stdout, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stdout
+    assert "study: interrupted" in stdout and "Traceback" not in stdout
+    time.sleep(5)
+    assert _session_pids(proc.pid) == set()
+    assert not (tdir / "done").exists()
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert json.loads((tdir / "done").read_text())["resumed"] is True
+    assert "resumed_from" in json.loads((tdir / "config.json").read_text())

@@ -137,6 +137,7 @@ def _run_on_ray(ray: Any, pending: list[Trial], out: Path, address: str | None,
         init["num_cpus"] = max_concurrent or os.cpu_count() or 1
     else:
         init["address"] = address
+    running: dict[Any, tuple[Trial, float]] = {}
     try:
         ray.init(**init)
     except ConnectionError as exc:
@@ -150,7 +151,6 @@ def _run_on_ray(ray: Any, pending: list[Trial], out: Path, address: str | None,
         task = ray.remote(trial_task).options(num_cpus=1, max_retries=retries,
                                               retry_exceptions=False)
         queue = list(pending)
-        running: dict[Any, tuple[Trial, float]] = {}
         failed: list[str] = []
         started = 0
         while queue or running:
@@ -184,7 +184,7 @@ def _run_on_ray(ray: Any, pending: list[Trial], out: Path, address: str | None,
     except KeyboardInterrupt:
         log("study: interrupted; stopping the running trials (their newest checkpoints stay; "
             "run the same command again to resume)")
-        for ref in list(locals().get("running", {})):
+        for ref in running:
             ray.cancel(ref, force=True)
         return None
     finally:
