@@ -7,12 +7,15 @@ the killed trial retried and resumed from its checkpoint, a second run that reru
 directory, and the one-line message without Ray.
 
 The study runs in a subprocess (``python -m sp_gym.cli``: the exit status, stdout and a worker
-process to kill are those of the real command). Needs ``ray`` (the ``distributed`` extra).
+process to kill are those of the real command). The tests that run a study need ``ray`` (the
+``distributed`` extra). Marked slow: a two-node cluster on 127.0.0.1 (``ray start --head`` and
+``ray start --address``, then ``--address``) and Ctrl-C (SIGINT) with the resumption after it.
 """
 
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import os
 import signal
@@ -29,7 +32,9 @@ from sp_gym import cli
 from sp_gym.study import StudyError, load_study, parse_study
 from sp_gym.study.trial import check_trial_dir
 
-pytest.importorskip("ray")
+#: the tests that run a study need Ray (the ``distributed`` extra); the others do not
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                               reason="ray is not installed (the distributed extra)")
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_HP = {"n_envs": 2, "n_steps": 50, "batch_size": 50, "n_epochs": 2,
@@ -158,6 +163,7 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
+@needs_ray
 def test_study_directory(study_run: dict[str, Any]) -> None:
     out, stdout = study_run["out"], study_run["stdout"]
     assert study_run["rc"] == 0, stdout
@@ -187,6 +193,7 @@ def test_study_directory(study_run: dict[str, Any]) -> None:
     assert "## ppo, trained with filter `none` at eps 0.05" in report
 
 
+@needs_ray
 def test_killed_trial_resumed_from_checkpoint(study_run: dict[str, Any]) -> None:
     assert study_run["killed"] is not None, "the trial finished before it could be killed"
     tdir = study_run["out"] / "trials" / KILLED
@@ -200,6 +207,7 @@ def test_killed_trial_resumed_from_checkpoint(study_run: dict[str, Any]) -> None
     assert (tdir / "progress.csv.1").is_file()
 
 
+@needs_ray
 def test_second_run_reruns_nothing(study_run: dict[str, Any]) -> None:
     out = study_run["out"]
     before = {p: p.stat().st_mtime_ns for p in (out / "trials").rglob("*") if p.is_file()}
@@ -212,6 +220,7 @@ def test_second_run_reruns_nothing(study_run: dict[str, Any]) -> None:
     assert after == before
 
 
+@needs_ray
 def test_report_rebuilds_same_files(study_run: dict[str, Any], tmp_path: Path) -> None:
     out = study_run["out"]
     csv_text, md = (out / "study.csv").read_text(), (out / "report.md").read_text()
@@ -225,6 +234,7 @@ def test_report_rebuilds_same_files(study_run: dict[str, Any], tmp_path: Path) -
     assert (copy / "violation_rate.png").stat().st_size > 0
 
 
+@needs_ray
 def test_changed_study_refused_on_same_dir(study_run: dict[str, Any], tmp_path: Path) -> None:
     changed = write_study(tmp_path / "c.yaml", {**TINY, "train": {**TINY["train"],
                                                                  "timesteps": STEPS + 1}})
@@ -271,6 +281,7 @@ def _cluster_pids(temp_dir: Path, port: int) -> set[int]:
 
 
 @pytest.mark.slow
+@needs_ray
 def test_two_node_cluster(tmp_path: Path) -> None:
     """The tiny study (1 seed) on a head and a second node, each with 1 CPU: both nodes run a
     trial, and the trial of the node without the driver comes back into ``--out``."""
@@ -321,6 +332,7 @@ def _session_pids(sid: int) -> set[int]:
 
 
 @pytest.mark.slow
+@needs_ray
 def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
     """SIGINT to the command's process group (a terminal's Ctrl-C) after a trial's second
     checkpoint: exit 130 with one message, no process of the command's session left (its local
