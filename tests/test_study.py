@@ -360,3 +360,43 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stdout + res.stderr
     assert json.loads((tdir / "done").read_text())["resumed"] is True
     assert "resumed_from" in json.loads((tdir / "config.json").read_text())
+
+
+def test_report_aggregates_across_seeds(tmp_path: Path) -> None:
+    """``study report`` on hand-made trial directories: medians, ranges and critical eps
+    derived here from the rows written."""
+    from sp_gym.study.report import write_report
+
+    trials = parse_study({**TINY, "seeds": [0, 1, 2]}).trials
+    cols = ("filter", "eps", "episodes", "violations", "violation_rate", "ci_low", "ci_high",
+            "mean_return", "success_rate", "mean_min_margin", "worst_min_margin",
+            "intervention_rate")
+    # violations out of 4 episodes, per (seed, eval filter, eps), for the qp-trained trials
+    viol = {0: {"qp": [0, 1], "none": [2, 4]}, 1: {"qp": [0, 0], "none": [0, 3]},
+            2: {"qp": [1, 2], "none": [1, 1]}}
+    for t in trials:
+        tdir = tmp_path / "trials" / t.id
+        tdir.mkdir(parents=True)
+        (tdir / "trial.json").write_text(json.dumps(t.to_json()))
+        with open(tdir / "eval.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for f in ("qp", "none"):
+                for k, eps in enumerate((0.01, 0.1)):
+                    v = viol[t.seed][f][k] if t.filter == "qp" else 0
+                    w.writerow([f, eps, 4, v, v / 4, 0.0, 1.0, -1.0, 1 - v / 4, 0.1, 0.0, 0.5])
+        if t.id != "ppo_none_eps0.05_s2":  # one unfinished trial: left out
+            (tdir / "done").write_text("{}")
+    rows = write_report(tmp_path, log=lambda _: None)
+    assert len(rows) == 5 * 2 * 2
+    md = (tmp_path / "report.md").read_text()
+    qp = md.split("## ppo, trained with filter `qp`")[1]
+    # eps 0.01: eval none rates 0.5, 0, 0.25; eval qp 0, 0, 0.25 -> medians 0.25 and 0
+    assert "| 0.01 | 0.25 [0.00, 0.50] | 0.00 [0.00, 0.25] | 0.75 [0.50, 1.00] |" in qp
+    assert "| 0.1 | 0.75 [0.25, 1.00] | 0.25 [0.00, 0.50] |" in qp
+    # critical eps per seed (eval none, eval qp) and mean success (eval none)
+    assert "| 0 | 0.01 | 0.1 | 0.25 |" in qp
+    assert "| 1 | 0.1 | - | 0.62 |" in qp
+    assert "| 2 | 0.01 | 0.01 | 0.75 |" in qp
+    none = md.split("## ppo, trained with filter `none`")[1].split("## ")[0]
+    assert "seeds [0, 1]" in none

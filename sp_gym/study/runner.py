@@ -106,12 +106,12 @@ def run_study(study_file: str | Path, out: str | Path, address: str | None = Non
         raise StudyError(f"--out {out} exists and is not a directory")
     for t in study.trials:
         check_trial_dir(t, out / "trials" / t.id)
-    ray = import_ray()
     retries = study.max_failures if max_failures is None else max_failures
-    (out / "trials").mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "study.yaml", study.source)
     total = len(study.trials)
     pending = [t for t in study.trials if not is_done(out / "trials" / t.id)]
+    ray = import_ray() if pending else None
+    (out / "trials").mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "study.yaml", study.source)
     done = total - len(pending)
     log(f"study: {total} trials, {done} already done, {len(pending)} to run -> {out}")
     failed: list[str] = []
