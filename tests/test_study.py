@@ -285,8 +285,11 @@ def _cluster_pids(temp_dir: Path, port: int) -> set[int]:
 def test_two_node_cluster(tmp_path: Path) -> None:
     """The tiny study (1 seed) on a head and a second node, each with 1 CPU: both nodes run a
     trial, and the trial of the node without the driver comes back into ``--out``."""
+    import tempfile
+
     ray_bin = str(Path(sys.executable).with_name("ray"))
-    port, temp = _free_port(), tmp_path / "ray"
+    # a short --temp-dir: Ray's unix sockets live under it (paths are limited to ~107 bytes)
+    port, temp = _free_port(), Path(tempfile.mkdtemp(prefix="spray", dir="/tmp"))
     common = ["--num-cpus=1", "--node-ip-address=127.0.0.1", "--disable-usage-stats"]
     try:
         subprocess.run([ray_bin, "start", "--head", f"--port={port}", f"--temp-dir={temp}",
@@ -317,6 +320,9 @@ def test_two_node_cluster(tmp_path: Path) -> None:
                 except ProcessLookupError:
                     pass
             time.sleep(3)
+        import shutil
+
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def _session_pids(sid: int) -> set[int]:
