@@ -77,6 +77,26 @@ def _snapshot(tdir: Path) -> bytes | None:
     return None
 
 
+def _check_reachable(address: str | None, timeout: float = 5.0) -> None:
+    """A ``HOST:PORT`` or ``ray://HOST:PORT`` address must accept a TCP connection (Ray itself
+    would retry a dead address for minutes); ``auto`` and ``None`` are left to Ray."""
+    import socket
+
+    if address is None or address == "auto":
+        return
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        raise StudyError(f"--address {address}: expected auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise StudyError(f"--address {address}: nothing answers there ({exc.strerror or exc}); "
+                         "start the cluster with `ray start --head` (its port, or ray:// and "
+                         "the client port 10001), or leave --address out for a local "
+                         "Ray") from None
+
+
 def run_study(study_file: str | Path, out: str | Path, address: str | None = None,
               max_concurrent: int | None = None, max_failures: int | None = None,
               log: Callable[[str], None] = print) -> int:
@@ -110,6 +130,8 @@ def run_study(study_file: str | Path, out: str | Path, address: str | None = Non
     total = len(study.trials)
     pending = [t for t in study.trials if not is_done(out / "trials" / t.id)]
     ray = import_ray() if pending else None
+    if pending:
+        _check_reachable(address)
     (out / "trials").mkdir(parents=True, exist_ok=True)
     atomic_write(out / "study.yaml", study.source)
     done = total - len(pending)
