@@ -14,7 +14,9 @@ scratch directory's checkpoints; one on another node starts again from what ``DI
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -25,7 +27,14 @@ from typing import Any
 
 from sp_gym.errors import SPGymError
 from sp_gym.study.spec import Study, StudyError, Trial, load_study
-from sp_gym.study.trial import check_trial_dir, is_done, pack, run_trial, unpack
+from sp_gym.study.trial import (
+    TRIAL_JSON,
+    check_trial_dir,
+    is_done,
+    pack,
+    run_trial,
+    unpack,
+)
 
 INSTALL_HINT = "pip install -c constraints.txt -e '.[distributed]'"
 
@@ -62,6 +71,9 @@ def trial_task(trial: Trial, out: str, driver_node: str | None,
         summary = run_trial(trial, Path(out) / "trials" / trial.id, node)
         return {"summary": summary, "node": node, "payload": None, "seconds": time.time() - t0}
     tdir = scratch_dir(Path(out), trial)
+    if (tdir / TRIAL_JSON).is_file() and json.loads(
+            (tdir / TRIAL_JSON).read_text()) != trial.to_json():
+        shutil.rmtree(tdir)  # an older version of the trial (DIR's copy was deleted to rerun)
     if snapshot is not None and not (tdir / "checkpoints").is_dir():
         unpack(snapshot, tdir)
     summary = run_trial(trial, tdir, node)
@@ -160,12 +172,21 @@ def _run_on_ray(ray: Any, pending: list[Trial], out: Path, address: str | None,
     else:
         init["address"] = address
     running: dict[Any, tuple[Trial, float]] = {}
-    try:
-        ray.init(**init)
-    except ConnectionError as exc:
-        raise StudyError(f"--address {address}: cannot join a Ray cluster ({exc}); start one "
-                         "with `ray start --head`, or leave --address out for a local "
-                         "Ray") from None
+    for attempt in (1, 2):
+        try:
+            ray.init(**init)
+            break
+        except ConnectionError as exc:
+            raise StudyError(f"--address {address}: cannot join a Ray cluster ({exc}); start "
+                             "one with `ray start --head`, or leave --address out for a local "
+                             "Ray") from None
+        except Exception as exc:  # noqa: BLE001 (Ray raises a bare Exception on a slow start)
+            # a local Ray gives its raylet 30 s to register: an overloaded machine can miss it
+            ray.shutdown()
+            if attempt == 2 or address is not None:
+                raise StudyError(f"Ray did not start ({exc}); run the same command again (on "
+                                 "a loaded machine, with fewer --max-concurrent)") from None
+            log(f"study: Ray did not start ({exc}); trying once more")
     try:
         client = address is not None and address.startswith("ray://")
         driver_node = None if client else ray.get_runtime_context().get_node_id()

@@ -280,4 +280,10 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
                         eval_episodes=eval_eps_n, vec=train["vec"], eval_grid=grid,
                         eval_episodes_per_eps=episodes, eval_filters=filters,
                         eval_seed=eval_seed, eval_which=ev["which"]))
+    ids = [t.id for t in trials]
+    if len(set(ids)) != len(ids):
+        dup = sorted({i for i in ids if ids.count(i) > 1})[:3]
+        raise StudyError(f"train.eps: values too close to tell apart in trial names (e.g. "
+                         f"{dup}); give eps values that differ in their first 6 significant "
+                         "digits")
     return Study(trials=tuple(trials), max_failures=max_failures, source=source)
