@@ -148,7 +148,8 @@ def study_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     deadline = time.time() + 400
     while killed is None and proc.poll() is None and time.time() < deadline:
         ckpts = list((tdir / "checkpoints").glob("model_*_steps.zip"))
-        if len(ckpts) >= 2 and (tdir / "running.json").is_file() and not (tdir / "model.zip").exists():
+        running = (tdir / "running.json").is_file() and not (tdir / "model.zip").exists()
+        if len(ckpts) >= 2 and running:
             pid = json.loads((tdir / "running.json").read_text())["pid"]
             os.kill(pid, signal.SIGKILL)
             killed = {"pid": pid, "checkpoints": len(ckpts)}
