@@ -40,6 +40,7 @@ def _rollout(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     import sp_gym  # noqa: F401
+    from sp_gym.envs.base import SlowFastEnv
     from sp_gym.wrappers import CBFSafetyFilter, SafetyMonitor
 
     env_id = check_env_id(args.env)
@@ -49,17 +50,18 @@ def _rollout(args: argparse.Namespace) -> int:
                          "itself the filter; use --filter none (or its optimizer='exact' mode)")
     if args.filter != "none":
         env = CBFSafetyFilter(env, method=args.filter)
-    env = SafetyMonitor(env)
-    base = env.unwrapped
-    env.reset(seed=args.seed)
+    monitor = SafetyMonitor(env)
+    monitor.reset(seed=args.seed)
+    space = monitor.action_space
+    assert isinstance(space, gym.spaces.Box), "sp_gym envs have Box action spaces"
     rng = np.random.default_rng(args.seed)
-    info: dict = {}
     for _ in range(args.steps):
-        action = rng.uniform(env.action_space.low, env.action_space.high)
-        _, _, term, trunc, info = env.step(action)
+        _, _, term, trunc, _ = monitor.step(rng.uniform(space.low, space.high))
         if term or trunc:
             break
-    stats = env.episode_stats()  # type: ignore[attr-defined]
+    stats = monitor.episode_stats()
+    base = monitor.unwrapped
+    assert isinstance(base, SlowFastEnv), f"{env_id} is an sp_gym env"
     stats.update(env=args.env, eps=base.eps, filter=args.filter, seed=args.seed)
     print(json.dumps(stats, indent=2, default=float))
     return 0
@@ -144,16 +146,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sp-gym", description=__doc__)
     parser.add_argument("--version", action="version", version=f"sp-gym {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
-    ro = sub.add_parser("rollout", help="run an env under random nominal actions and print a safety summary")
+    ro = sub.add_parser("rollout",
+                        help="run an env under random nominal actions and print a safety summary")
     ro.add_argument("--env", default="sp_gym/ArmMotor-v0")
     ro.add_argument("--eps", type=float, default=0.005)
-    ro.add_argument("--filter", default="qp", choices=["none", "qp", "half_sontag", "softplus", "osqp"])
+    ro.add_argument("--filter", default="qp",
+                    choices=["none", "qp", "half_sontag", "softplus", "osqp"])
     ro.add_argument("--steps", type=_positive_int, default=1000)
     ro.add_argument("--seed", type=int, default=0)
     ro.set_defaults(func=_rollout)
-    rp = sub.add_parser("reproduce", help="run the paper's experiments: figures, CSVs, summary.json")
-    rp.add_argument("experiment", nargs="?", default="all", choices=["all", "toy", "arm", "optimizer"])
-    rp.add_argument("--out", default="reproduce_out", help="output directory (default: reproduce_out)")
+    rp = sub.add_parser("reproduce",
+                        help="run the paper's experiments: figures, CSVs, summary.json")
+    rp.add_argument("experiment", nargs="?", default="all",
+                    choices=["all", "toy", "arm", "optimizer"])
+    rp.add_argument("--out", default="reproduce_out",
+                    help="output directory (default: reproduce_out)")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     rp.set_defaults(func=_reproduce)
     _add_study_parser(sub)

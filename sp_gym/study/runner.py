@@ -150,10 +150,11 @@ def run_study(study_file: str | Path, out: str | Path, address: str | None = Non
     log(f"study: {total} trials, {done} already done, {len(pending)} to run -> {out}")
     failed: list[str] = []
     if pending:
-        failed = _run_on_ray(ray, pending, out, address, max_concurrent, retries, done, total,
+        result = _run_on_ray(ray, pending, out, address, max_concurrent, retries, done, total,
                              log)
-        if failed is None:
+        if result is None:
             return 130
+        failed = result
     write_report(out, log=log)
     if failed:
         log(f"study: {len(failed)} trials failed ({', '.join(failed)}); see "
