@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import (
@@ -61,9 +62,9 @@ class Trajectory:
         return self.finite and self.min_margin >= -tol
 
 
-def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: Sequence[float],
+def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: ArrayLike,
              horizon: float, dt: float = 0.01, substeps: int = 4,
-             action: Sequence[float] | None = None, rtol: float = DEFAULT_RTOL,
+             action: ArrayLike | None = None, rtol: float = DEFAULT_RTOL,
              atol: float = DEFAULT_ATOL) -> Trajectory:
     """Run the closed loop ``u = feedback(x, z, action)`` of the *full* system for ``horizon``.
 
