@@ -10,8 +10,7 @@ Importing the package registers the environments::
 
 from __future__ import annotations
 
-from gymnasium.envs.registration import register, registry
-
+from sp_gym import registry as _registry
 from sp_gym.errors import (
     InvalidActionError,
     InvalidParameterError,
@@ -22,19 +21,11 @@ from sp_gym.errors import (
 
 __version__ = "0.1.0"
 
-#: id -> (entry point, vector entry point, max_episode_steps)
-ENV_IDS: dict[str, tuple[str, str, int]] = {
-    "sp_gym/Toy-v0": ("sp_gym.envs.toy:ToyEnv", "sp_gym.envs.vector:make_toy_vector", 2000),
-    "sp_gym/ArmMotor-v0": ("sp_gym.envs.arm_motor:ArmMotorEnv",
-                           "sp_gym.envs.vector:make_arm_vector", 1000),
-    "sp_gym/PlantOptimizer-v0": ("sp_gym.envs.plant_optimizer:PlantOptimizerEnv",
-                                 "sp_gym.envs.vector:make_plant_vector", 1000),
-}
-
-for _id, (_entry, _vec_entry, _steps) in ENV_IDS.items():
-    if _id not in registry:
-        register(id=_id, entry_point=_entry, vector_entry_point=_vec_entry,
-                 max_episode_steps=_steps)
+_registry.register_builtins()
+#: ``id -> (entry point, vector entry point, max_episode_steps)`` of every registered env: the
+#: built-ins and any registered since with :func:`sp_gym.registry.register_env` (the registry's
+#: own live table, :data:`sp_gym.registry.ENV_IDS`).
+ENV_IDS = _registry.ENV_IDS
 
 #: The public API, imported on first access (``import sp_gym`` stays light: no numba/osqp until
 #: something is used).
@@ -52,6 +43,8 @@ _LAZY = {
     "make_env": "sp_gym.evaluation", "make_vector_env": "sp_gym.evaluation",
     "violation_rates": "sp_gym.evaluation", "simulate": "sp_gym.evaluation",
     "critical_eps": "sp_gym.evaluation",
+    "register_env": "sp_gym.registry", "SlowFastSystem": "sp_gym.systems",
+    "SystemKernels": "sp_gym.systems", "SlowFastEnv": "sp_gym.envs",
 }
 
 

@@ -4,7 +4,10 @@
 * the independent reference models (``tests/reference_models.py``) as the fixture ``rm``;
 * the accuracy cases (system, initial state, piecewise-constant input sequence) and a
   session-wide cache of their reference solutions, so that the slow Radau / event-based
-  reference runs once per case even when several test files compare against it.
+  reference runs once per case even when several test files compare against it;
+* the per-env tables, derived from :mod:`sp_gym.registry` (:data:`BUILTIN_IDS`,
+  :data:`CONTRACT_IDS`), and the worked example of ``docs/custom_system.md``
+  (``examples/dc_motor_cart.py``) as the module-scoped fixture ``example``.
 """
 
 from __future__ import annotations
@@ -16,7 +19,11 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
+import importlib
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -28,7 +35,16 @@ try:
 except ImportError:  # pragma: no cover - depends on how pytest puts tests/ on sys.path
     import reference_models as _rm
 
-from sp_gym.systems import ArmSystem, PlantOptimizerSystem, ToySystem
+import sp_gym
+from sp_gym import registry
+
+#: The built-in env ids (from the registry).
+BUILTIN_IDS: tuple[str, ...] = tuple(i for i, e in registry.ENVS.items() if e.builtin)
+#: The id the worked example registers (``examples/dc_motor_cart.py``; a test checks it).
+EXAMPLE_ID = "my_lab/DCMotorCart-v0"
+#: Every id the contract tests run on: the built-ins and the worked example.
+CONTRACT_IDS: tuple[str, ...] = (*BUILTIN_IDS, EXAMPLE_ID)
+EXAMPLES_DIR = Path(__file__).resolve().parents[1] / "examples"
 
 #: Control period of every env (its default) and the accuracy horizon (s).
 DT = 0.01
@@ -53,12 +69,13 @@ class AccuracyCase:
     seed: int
 
     def system(self) -> Any:
-        return {"arm": ArmSystem, "toy": ToySystem, "plant": PlantOptimizerSystem}[self.name]()
+        """The env's system at its default parameters (the class from the registry)."""
+        return registry.ENVS[self.env_id].system_class()()
 
     def pieces(self, seed: int | None = None, n: int = N_PIECES) -> np.ndarray:
         """The ``(n, n_u)`` input pieces, uniform in ``[low, high]`` (fixed seed)."""
         rng = np.random.default_rng(self.seed if seed is None else seed)
-        n_u = {"arm": 2, "toy": 1, "plant": 1}[self.name]
+        n_u = registry.ENVS[self.env_id].system_class().n_u
         return rng.uniform(self.low, self.high, size=(n, n_u))
 
     def actions(self, seed: int | None = None, hold: int = HOLD) -> np.ndarray:
@@ -95,6 +112,46 @@ def reference_solution(case: AccuracyCase, eps: float, seed: int | None = None,
             out, switches = _rm.rollout(case.name, np.array(case.y0), pieces, hold * DT, eps), []
         _REFERENCE_CACHE[key] = (out, switches)
     return _REFERENCE_CACHE[key]
+
+
+def _import_example() -> ModuleType:
+    """Import (or, after an earlier module unregistered it, reload) the worked example, which
+    registers its env."""
+    if str(EXAMPLES_DIR) not in sys.path:
+        sys.path.insert(0, str(EXAMPLES_DIR))
+    module = sys.modules.get("dc_motor_cart")
+    if module is None:
+        return importlib.import_module("dc_motor_cart")
+    if module.ENV_ID not in registry.ENVS:
+        module = importlib.reload(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def example() -> Iterator[ModuleType]:
+    """The worked example ``examples/dc_motor_cart.py``, its env registered for the module's
+    tests and unregistered after (so that the tests of the built-in env list, e.g.
+    ``sp_gym.ENV_IDS``, see the built-ins only)."""
+    module = _import_example()
+    try:
+        yield module
+    finally:
+        if module.ENV_ID in registry.ENVS:
+            registry.unregister_env(module.ENV_ID)
+
+
+@pytest.fixture
+def env_id_registered(request: pytest.FixtureRequest) -> Any:
+    """``env_id_registered(env_id)``: ``env_id``, with the worked example registered first when
+    it is the example's id (for tests parametrised over :data:`CONTRACT_IDS`)."""
+
+    def get(env_id: str) -> str:
+        if env_id == EXAMPLE_ID:
+            request.getfixturevalue("example")
+        assert env_id in sp_gym.ENV_IDS, env_id
+        return env_id
+
+    return get
 
 
 @pytest.fixture(scope="session")

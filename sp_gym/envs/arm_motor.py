@@ -22,8 +22,8 @@ _MAX_START_DRAWS = 1000
 
 @njit
 def _reward_batch_kernel(y, a, prm, out):
-    """:meth:`ArmMotorEnv._reward` for each row of ``y`` ``(N, 6)`` and ``a`` ``(N, 2)``, in the
-    same operation order (so equal to it bit for bit); one pass instead of fifteen numpy calls.
+    """The arm's reward (see :class:`ArmMotorEnv`, Rewards) of each row of ``y`` ``(N, 6)`` and
+    ``a`` ``(N, 2)`` into ``out`` ``(N,)``; the single env calls it with ``N = 1``.
 
     ``prm = (q_target_1, q_target_2, target_bonus, 1 / (2 sigma^2), w_omega, w_action)``.
     """
@@ -193,24 +193,13 @@ class ArmMotorEnv(SlowFastEnv):
             f"no safe start in {_MAX_START_DRAWS} draws with init_noise={self.init_noise}; "
             "narrow it (the safe set is the joint box minus the obstacles)")
 
-    def _reward(self, a: np.ndarray) -> float:
-        y = self._integrator.y
-        e1, e2 = y[0] - self.q_target[0], y[1] - self.q_target[1]
-        e_sq = e1 * e1 + e2 * e2
-        return (self.target_bonus * math.exp(-e_sq * self._inv_2sigma_sq)
-                - (e_sq + self.w_omega * (y[2] * y[2] + y[3] * y[3])
-                   + self.w_action * (a[0] * a[0] + a[1] * a[1])))
-
-    def is_success(self) -> bool:
-        """Final angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
-        return self.distance_to_target() < math.radians(5.0)
-
     def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         prm = np.array([self.q_target[0], self.q_target[1], self.target_bonus,
                         self._inv_2sigma_sq, self.w_omega, self.w_action], dtype=np.float64)
         return _reward_batch_kernel, prm
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        """Angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)
 
     def distance_to_target(self) -> float:

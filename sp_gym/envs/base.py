@@ -3,6 +3,20 @@
 Subclasses provide the system, the spaces, the initial-state distribution, the reward and the
 picture; this class owns validation, the integrator, the stage feedback law, safety accounting in
 ``info`` and non-finite handling. It never truncates (``max_episode_steps`` at registration does).
+
+What a subclass writes (see ``docs/custom_system.md``):
+
+=========================== ==================================================================
+``__init__``                build the system, call ``super().__init__``, set the two spaces
+``_initial_state(rng)``     a start ``y = (x, z)`` drawn with ``rng``
+``_reward_kernel()``        ``(kernel, params)``: the reward, written once for a batch
+                            (``kernel(Y, A, params, out)``); the single env calls it with
+                            ``N = 1``, the vector env with ``N = num_envs``
+``_success_batch(Y)``       task success of each row of ``Y`` (``bool`` array); the single
+                            env's :meth:`SlowFastEnv.is_success` is its ``N = 1`` case
+``_draw(surface)``          optional: the picture (``render``)
+``supports_cbf_filter``     optional class attribute (default ``True``)
+=========================== ==================================================================
 """
 
 from __future__ import annotations
@@ -41,8 +55,8 @@ INFO_KEYS: tuple[str, ...] = (
 @njit
 def quadratic_reward_kernel(y, a, prm, out):
     """``-(w_e e^2 + w_a a_0^2)`` with ``e = y_0 - target`` for each row of ``y`` ``(N, n_y)``
-    and ``a`` ``(N, n_u)``: the reward of the toy and the plant, in the operation order of their
-    scalar :meth:`SlowFastEnv._reward` (bit for bit). ``prm = (target, w_e, w_a)``.
+    and ``a`` ``(N, n_u)``: the reward of the toy and the plant (their
+    :meth:`SlowFastEnv._reward_kernel`). ``prm = (target, w_e, w_a)``.
     """
     target, w_e, w_a = prm[0], prm[1], prm[2]
     for i in range(y.shape[0]):
@@ -95,6 +109,10 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    #: Whether :class:`sp_gym.wrappers.CBFSafetyFilter` applies: the action is the input of the
+    #: reduced model (``False`` where the env's fast system is itself the filter, as for
+    #: ``PlantOptimizer-v0``, whose action is the optimiser's desired input).
+    supports_cbf_filter: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -134,6 +152,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self.last_action = np.zeros(system.n_u)
         #: Steps taken since construction (a wrapper sees whether its inner env stepped).
         self.n_steps_taken = 0
+        #: ``(kernel, params, out)`` of the batch reward, read at the first step after each
+        #: reset (see :meth:`_reward`)
+        self._reward_call: tuple[Callable[..., None], np.ndarray, np.ndarray] | None = None
 
     # -- public attributes ---------------------------------------------------------------------
     @property
@@ -215,8 +236,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         """Hook: subclasses may restrict ``eps`` (e.g. the exact-QP plant needs ``eps = 0``)."""
 
     def is_success(self) -> bool:
-        """Task success at the current state (env-specific; see each env's docstring)."""
-        raise NotImplementedError
+        """Task success at the current state (env-specific; see each env's docstring): the
+        ``N = 1`` case of :meth:`_success_batch`."""
+        return bool(self._success_batch(self._integrator.y.reshape(1, -1))[0])
 
     # -- gymnasium API -------------------------------------------------------------------------
     def reset(
@@ -247,6 +269,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                 )
         self._integrator.y[:] = self._prepare_state(y, self.eps)
         self._integrator.reset_adaptation()
+        self._reward_call = None  # reward parameters are read again at the next step
         info = self._reset_info()
         return self._observation(), info
 
@@ -305,6 +328,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_renderer"] = None
+        state["_reward_call"] = None  # rebuilt at the next step
         return state
 
     # -- helpers -------------------------------------------------------------------------------
@@ -342,33 +366,53 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     def _observation(self) -> np.ndarray:
         return self._integrator.y.astype(np.float32)
 
-    # -- to implement ----------------------------------------------------------------------------
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
-        raise NotImplementedError
-
     def _reward(self, a: np.ndarray) -> float:
-        raise NotImplementedError
+        """The reward of the step just taken under action ``a``: the ``N = 1`` case of
+        :meth:`_reward_kernel` (so the single and the vector env agree bit for bit).
 
-    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray] | None:
-        """Hook: ``(kernel, params)``, a compiled module-level ``kernel(Y, A, params, out)``
-        writing :meth:`_reward` of each row of ``Y`` ``(N, n_x + n_z)`` and ``A`` ``(N, n_u)``
-        into ``out`` ``(N,)`` bit for bit, and its ``params`` (float64). The vector env runs it
-        in every worker process beside the stepper. ``None`` (default): the vector env calls
-        :meth:`_reward_batch` in this process, which a subclass then overrides.
+        The kernel's parameters are read at the first step after each :meth:`reset`, so an
+        attribute the reward depends on (e.g. a target) may be changed between episodes.
         """
-        return None
+        call = self._reward_call
+        if call is None:
+            kernel, params = self._reward_kernel()
+            call = self._reward_call = (kernel, np.ascontiguousarray(params, np.float64),
+                                        np.empty(1))
+        call[0](self._integrator.y.reshape(1, -1), a.reshape(1, -1), call[1], call[2])
+        return float(call[2][0])
 
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """:meth:`_reward` for a batch ``(N, n_x + n_z)`` of states and ``(N, n_u)`` of actions
-        (by :meth:`_reward_kernel`)."""
-        rk = self._reward_kernel()
-        if rk is None:
-            raise NotImplementedError(
-                f"{type(self).__name__} needs _reward_kernel or _reward_batch for vector envs")
+        """The rewards of a batch ``(N, n_x + n_z)`` of states and ``(N, n_u)`` of actions (by
+        :meth:`_reward_kernel`)."""
+        kernel, params = self._reward_kernel()
         out = np.empty(y.shape[0])
-        rk[0](np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64),
-              rk[1], out)
+        kernel(np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64),
+               np.ascontiguousarray(params, np.float64), out)
         return out
+
+    # -- to implement ----------------------------------------------------------------------------
+    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """A start state ``y = (x, z)`` ``(n_x + n_z,)`` drawn with ``rng`` (the env's seeded
+        generator)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement _initial_state(rng)")
+
+    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+        """The reward, written once for a batch: ``(kernel, params)``.
+
+        ``kernel(Y, A, params, out)`` writes the reward of each row of ``Y`` ``(N, n_x + n_z)``
+        (the states after the step) and ``A`` ``(N, n_u)`` (the actions, env units) into
+        ``out`` ``(N,)``; ``params`` is a float64 vector of the env's reward parameters. A
+        module-level compiled kernel (``@sp_gym._jit.njit``) also runs in the vector env's
+        worker processes beside the stepper. The single env calls it with ``N = 1``.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} must implement _reward_kernel() -> (kernel, params): the "
+            "batch reward kernel(Y, A, params, out) (see SlowFastEnv._reward_kernel)")
+
+    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        """Task success (``bool`` array ``(N,)``) of each row of ``y`` ``(N, n_x + n_z)``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} must implement _success_batch(Y) -> bool array (N,)")
 
     def _draw(self, surface: Any) -> None:
         raise NotImplementedError

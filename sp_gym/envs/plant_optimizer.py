@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -81,7 +81,7 @@ class PlantOptimizerEnv(SlowFastEnv):
     """
 
     #: The action is the optimiser's *desired* input; its fast system is itself the filter.
-    supports_cbf_filter = False
+    supports_cbf_filter: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -133,25 +133,17 @@ class PlantOptimizerEnv(SlowFastEnv):
             y[1:] = self.system.qp_solution(y[0], y[1])
         return y
 
-    #: reward weights ``(w_e, w_a)`` of :meth:`_reward` (its vector kernel takes them too)
+    #: reward weights ``(w_e, w_a)``: ``r = -(w_e (x - x_target)^2 + w_a a^2)``
     _REWARD_WEIGHTS = (0.01, 0.001)
-
-    def _reward(self, a: np.ndarray) -> float:
-        e = self._integrator.y[0] - self.x_target
-        w_e, w_a = self._REWARD_WEIGHTS
-        return -(w_e * e * e + w_a * a[0] * a[0])
 
     def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         return quadratic_reward_kernel, np.array([self.x_target, *self._REWARD_WEIGHTS])
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        """``x`` within 0.5 of the reachable point nearest the target,
+        ``clip(x_target, x_lo, x_hi)``."""
         prm = self.system.params
         return np.abs(y[:, 0] - np.clip(self.x_target, prm.x_lo, prm.x_hi)) < 0.5
-
-    def is_success(self) -> bool:
-        """``x`` within 0.5 of the reachable point nearest the target, ``clip(x_target, x_lo, x_hi)``."""
-        prm = self.system.params
-        return bool(abs(self._integrator.y[0] - np.clip(self.x_target, prm.x_lo, prm.x_hi)) < 0.5)
 
     def _check_eps_allowed(self, eps: float) -> None:
         if self.optimizer == "exact" and eps != 0.0:

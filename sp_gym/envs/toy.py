@@ -106,25 +106,17 @@ class ToyEnv(SlowFastEnv):
         x = rng.uniform(-n, n)
         return np.array([x, x + rng.uniform(-0.2 * n, 0.2 * n)])
 
-    #: reward weights ``(w_e, w_a)`` of :meth:`_reward` (its vector kernel takes them too)
+    #: reward weights ``(w_e, w_a)``: ``r = -(w_e (x - x_target)^2 + w_a a^2)``
     _REWARD_WEIGHTS = (1.0, 0.01)
-
-    def _reward(self, a: np.ndarray) -> float:
-        e = self._integrator.y[0] - self.x_target
-        w_e, w_a = self._REWARD_WEIGHTS
-        return -(w_e * e * e + w_a * a[0] * a[0])
 
     def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         return quadratic_reward_kernel, np.array([self.x_target, *self._REWARD_WEIGHTS])
 
     def _success_batch(self, y: np.ndarray) -> np.ndarray:
+        """``x`` within 0.1 of the reachable point nearest the target,
+        ``clip(x_target, -beta, beta)``."""
         beta = self.system.params.beta
         return np.abs(y[:, 0] - np.clip(self.x_target, -beta, beta)) < 0.1
-
-    def is_success(self) -> bool:
-        """``x`` within 0.1 of the reachable point nearest the target, ``clip(x_target, -beta, beta)``."""
-        beta = self.system.params.beta
-        return bool(abs(self._integrator.y[0] - np.clip(self.x_target, -beta, beta)) < 0.1)
 
     def _draw(self, surface: Any) -> None:
         from sp_gym.envs.rendering import draw_interval

@@ -159,7 +159,7 @@ class SlowFastVectorEnv(VectorEnv):
         else:
             self.Y = np.zeros((self.num_envs, n_y))
         self._Y_prev = np.zeros_like(self.Y)
-        # the env's compiled reward (if any) runs beside the stepper, in the workers too
+        # the env's compiled batch reward runs beside the stepper, in the workers too
         self._reward_kernel = proto._reward_kernel()
         self._R: np.ndarray | None = None
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
@@ -222,8 +222,8 @@ class SlowFastVectorEnv(VectorEnv):
                              (ref, batch, ("Y", "A", "CTX", "fallback", "OUT"))]
                 self._R = None
                 rk = self._reward_kernel
-                rk_ref = None if rk is None else _codegen.reference(rk[0])
-                if rk is not None and rk_ref is not None:
+                rk_ref = _codegen.reference(rk[0])
+                if rk_ref is not None:
                     params = self._pool.array("reward_params", rk[1].shape, whole=True)
                     params[:] = rk[1]
                     self._R = self._pool.array("R", (self.num_envs,))
@@ -357,11 +357,9 @@ class SlowFastVectorEnv(VectorEnv):
         margin = out[:, OUT_MARGIN]
         if self._pool_bound and self._R is not None:
             rewards = self._R.copy()  # computed by the workers (before the restore above)
-        elif self._reward_kernel is not None:
+        else:
             rewards = np.empty(self.num_envs)
             self._reward_kernel[0](self.Y, A, self._reward_kernel[1], rewards)
-        else:
-            rewards = self._proto._reward_batch(self.Y, A)
         self._steps += active
         terminated = nonfinite.copy()
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -458,18 +456,17 @@ class SlowFastVectorEnv(VectorEnv):
         self.set_feedback(self.feedback)
 
 
-def _factory(env_cls_path: str):
-    def make(num_envs: int = 1, max_episode_steps: int | None = None, **kwargs: Any) -> SlowFastVectorEnv:
-        module, name = env_cls_path.split(":")
-        import importlib
+def make_vector(env_cls: type[SlowFastEnv] | str, num_envs: int = 1,
+                max_episode_steps: int | None = None, **kwargs: Any) -> SlowFastVectorEnv:
+    """The native vector env of any sp_gym env class (or its ``"module:Class"``).
 
-        env_cls = getattr(importlib.import_module(module), name)
-        return SlowFastVectorEnv(env_cls, num_envs=num_envs, max_episode_steps=max_episode_steps,
-                                 **kwargs)
-    return make
+    Every registered id's vector entry point is a :class:`sp_gym.registry.VectorEntryPoint`,
+    which calls this; nothing here is per env.
+    """
+    from sp_gym.registry import load
+
+    return SlowFastVectorEnv(load(env_cls), num_envs=num_envs,
+                             max_episode_steps=max_episode_steps, **kwargs)
 
 
-make_toy_vector = _factory("sp_gym.envs.toy:ToyEnv")
-make_arm_vector = _factory("sp_gym.envs.arm_motor:ArmMotorEnv")
-make_plant_vector = _factory("sp_gym.envs.plant_optimizer:PlantOptimizerEnv")
 _ = gym  # the module documents gym.make_vec usage

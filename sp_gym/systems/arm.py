@@ -51,7 +51,6 @@ from sp_gym.systems.base import (
     check_finite_positive,
     check_float_array,
 )
-from sp_gym.systems.common import always_smooth, no_projection
 
 DEG = math.pi / 180.0
 
@@ -537,10 +536,12 @@ class ArmSystem(SlowFastSystem):
     n_x: ClassVar[int] = 4
     n_z: ClassVar[int] = 2
     n_u: ClassVar[int] = 2
+    #: the seven primitives and five overrides that share the arm's trigonometry and mass
+    #: matrix (``project_fast``/``switch_function`` are the defaults: one smooth mode)
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
-        constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        reduced_affine_barrier=reduced_affine_barrier, project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
+        constraints=constraints, barrier=barrier, slow_jac_z=slow_jac_z,
+        constraint_values=constraint_values, reduced_affine_barrier=reduced_affine_barrier,
         fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
         slow_constraints_jac=slow_constraints_jac,
     )

@@ -136,19 +136,6 @@ def constraint_values(x, p, out):
 
 
 @njit
-def slow_constraints(x, z, u, p, out, cval):
-    slow(x, z, u, p, out)
-    constraint_values(x, p, cval)
-
-
-@njit
-def slow_constraints_jac(x, z, u, p, out, cval, B):
-    slow(x, z, u, p, out)
-    constraint_values(x, p, cval)
-    slow_jac_z(x, p, B)
-
-
-@njit
 def constraints(x, p, out, grad):
     out[0] = x[0] - p[_LO]
     out[1] = p[_HI] - x[0]
@@ -208,12 +195,13 @@ class PlantOptimizerSystem(SlowFastSystem):
     n_z: ClassVar[int] = 2
     n_u: ClassVar[int] = 1
     constraint_names: ClassVar[tuple[str, ...]] = ("x>=x_lo", "x<=x_hi")
+    #: the seven primitives, ``constraint_values`` (cheaper than the default) and the
+    #: projected flow's modes; ``slow_constraints(_jac)`` are generated
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
-        constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        project_fast=project_fast, slow_jac_z=slow_jac_z, switch_function=switch_function,
-        fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
-        slow_constraints_jac=slow_constraints_jac,
+        constraints=constraints, barrier=barrier, slow_jac_z=slow_jac_z,
+        constraint_values=constraint_values, project_fast=project_fast,
+        switch_function=switch_function, fast_in_mode=fast_in_mode,
     )
     default_alpha: ClassVar[float] = 2.0
     default_eta: ClassVar[float] = 0.1

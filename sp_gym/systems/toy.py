@@ -6,7 +6,7 @@ r"""The paper's 2-D illustration of Theorem 1 (DESIGN 4.1).
 with :math:`z^{eq}(x, u) = u + x`, reduced model :math:`\dot x = u`, safe set
 :math:`S_x = \{|x| \le \beta\}` and barrier :math:`h(x) = \beta^2 - x^2`. The boundary layer
 :math:`d\tilde z/d\tau = -\tilde z` has :math:`U(\tilde z) = \tilde z^2/2` with
-:math:`b_1 = b_2 = 1/2`, :math:`b_3 = b_4 = 1`.
+:math:`b_1 = b_2 = 1/2`, :math:`b_3 = b_4 = 1` (the default ``lyapunov_P`` :math:`= 1/2`).
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import numpy as np
 
 from sp_gym._jit import njit
 from sp_gym.systems.base import SlowFastSystem, SystemKernels, check_finite_positive
-from sp_gym.systems.common import always_smooth, no_projection
 
 
 @dataclass(frozen=True)
@@ -66,19 +65,6 @@ def constraint_values(x, p, out):
 
 
 @njit
-def slow_constraints(x, z, u, p, out, cval):
-    slow(x, z, u, p, out)
-    constraint_values(x, p, cval)
-
-
-@njit
-def slow_constraints_jac(x, z, u, p, out, cval, B):
-    slow(x, z, u, p, out)
-    constraint_values(x, p, cval)
-    slow_jac_z(x, p, B)
-
-
-@njit
 def constraints(x, p, out, grad):
     out[0] = p[0] * p[0] - x[0] * x[0]
     grad[0, 0] = -2.0 * x[0]
@@ -96,11 +82,6 @@ def slow_jac_z(x, p, B):
 
 
 @njit
-def fast_in_mode(z, x, u, p, z_ref, out):
-    fast(z, x, u, p, out)
-
-
-@njit
 def sine_nominal(x, a, p, nom, out):
     """Filter nominal: the paper's :math:`\\pi_{des}(x) = k\\sin x` (``nom = (k,)``, k = 2) plus the
     action as a residual."""
@@ -115,12 +96,12 @@ class ToySystem(SlowFastSystem):
     n_z: ClassVar[int] = 1
     n_u: ClassVar[int] = 1
     constraint_names: ClassVar[tuple[str, ...]] = ("|x|<=beta",)
+    #: the seven primitives, plus ``constraint_values`` (cheaper than the default, which also
+    #: computes the gradient; it runs at every integrator stage); the rest is generated
     kernels: ClassVar[SystemKernels] = SystemKernels(
         slow=slow, fast=fast, z_eq=z_eq, reduced_affine=reduced_affine,
-        constraint_values=constraint_values, constraints=constraints, barrier=barrier,
-        project_fast=no_projection, slow_jac_z=slow_jac_z, switch_function=always_smooth,
-        fast_in_mode=fast_in_mode, slow_constraints=slow_constraints,
-        slow_constraints_jac=slow_constraints_jac,
+        constraints=constraints, barrier=barrier, slow_jac_z=slow_jac_z,
+        constraint_values=constraint_values,
     )
     #: Default filter gain (alpha(h) = alpha * h) and margin eta of the paper's toy.
     default_alpha: ClassVar[float] = 1.0
@@ -128,11 +109,6 @@ class ToySystem(SlowFastSystem):
 
     def __init__(self, params: ToyParams | None = None) -> None:
         super().__init__(params if params is not None else ToyParams())
-
-    @property
-    def lyapunov_P(self) -> np.ndarray:
-        """:math:`U(\\tilde z) = \\tilde z^\\top P \\tilde z` with :math:`P = 1/2`."""
-        return np.array([[0.5]])
 
     @property
     def fast_diag(self) -> np.ndarray:

@@ -1,0 +1,253 @@
+"""The one table of sp_gym environments: ids, entry points, horizons, systems, defaults.
+
+Every env, built-in or a researcher's own, is registered here by one call to
+:func:`register_env`; everything that needs a list of envs derives from this table:
+
+* gymnasium's registry (``gym.make``, ``gym.make_vec(..., vectorization_mode=
+  "vector_entry_point")``): :func:`register_env` registers the id with gymnasium, with the
+  native vector env :class:`sp_gym.envs.vector.SlowFastVectorEnv` as its vector entry point
+  (a :class:`VectorEntryPoint`; no per-env factory to write);
+* :data:`ENV_IDS` (also ``sp_gym.ENV_IDS``): ``id -> (entry point, vector entry point,
+  max_episode_steps)`` of every registered env, the ids the evaluation and training tools accept;
+* :data:`ENVS`: ``id -> EnvEntry`` with the system class and the default training
+  hyperparameters (:func:`default_hyperparams`) used where a hyperparameter file has no block
+  for the env;
+* the test suite's per-env tables (``tests/conftest.py``) and its contract tests, which are
+  parametrised over this table.
+
+Importing this module is light (no numba, no gymnasium env code): entry points are
+``"module:attribute"`` strings, imported on first use.
+
+Example::
+
+    from sp_gym.registry import register_env
+
+    register_env("my_lab/Cart-v0", entry_point="my_lab.cart:CartEnv",
+                 system="my_lab.cart:CartSystem", max_episode_steps=500)
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from sp_gym.errors import InvalidParameterError
+
+__all__ = [
+    "DEFAULT_HYPERPARAMS", "ENVS", "ENV_IDS", "EnvEntry", "VectorEntryPoint",
+    "default_hyperparams", "load", "register_builtins", "register_env", "unregister_env",
+]
+
+#: Default training hyperparameters of an env whose hyperparameter file has no block for it
+#: (per algorithm; see :func:`default_hyperparams`): the small MLP and the settings that train
+#: the built-in toy and plant, a sensible start for a low-dimensional system. Observations and
+#: rewards are normalised (``normalize: true``), so the system's units matter little.
+DEFAULT_HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "ppo": {"n_envs": 4, "normalize": True, "policy": "MlpPolicy", "n_steps": 256,
+            "batch_size": 256, "n_epochs": 10, "learning_rate": 3.0e-4, "gamma": 0.98,
+            "gae_lambda": 0.95, "policy_kwargs": "dict(net_arch=[64, 64], log_std_init=-1.0)"},
+    "sac": {"n_envs": 1, "normalize": True, "policy": "MlpPolicy", "learning_rate": 3.0e-4,
+            "buffer_size": 100000, "batch_size": 256, "gamma": 0.98, "learning_starts": 1000,
+            "policy_kwargs": "dict(net_arch=[64, 64])"},
+    "td3": {"n_envs": 1, "normalize": True, "policy": "MlpPolicy", "learning_rate": 1.0e-3,
+            "buffer_size": 100000, "batch_size": 256, "gamma": 0.98, "learning_starts": 1000,
+            "action_noise_std": 0.1, "policy_kwargs": "dict(net_arch=[64, 64])"},
+}
+
+
+def load(ref: str | Any) -> Any:
+    """The object an entry point names: ``"module:attribute"`` is imported; anything else
+    (a class) is returned as is."""
+    if not isinstance(ref, str):
+        return ref
+    module, sep, name = ref.partition(":")
+    if not sep or not module or not name:
+        raise InvalidParameterError(
+            f"entry point must be 'module:attribute' (e.g. 'my_lab.cart:CartEnv'), got {ref!r}")
+    obj: Any = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+class VectorEntryPoint:
+    """The vector entry point of a registered env: builds its native vector env.
+
+    ``VectorEntryPoint("pkg.mod:MyEnv")(num_envs=8, eps=[...], **kwargs)`` is
+    ``SlowFastVectorEnv(MyEnv, num_envs=8, eps=[...], **kwargs)``: the same kernels and the
+    same generated stepper as the single env, so a new env needs no vector code of its own.
+    Picklable and comparable (two entry points of the same env are equal).
+
+    Args:
+        entry_point: the single env class, or its ``"module:Class"``.
+    """
+
+    def __init__(self, entry_point: str | type) -> None:
+        self.entry_point = entry_point
+
+    def __call__(self, num_envs: int = 1, max_episode_steps: int | None = None,
+                 **kwargs: Any) -> Any:
+        from sp_gym.envs.vector import make_vector
+
+        return make_vector(self.entry_point, num_envs=num_envs,
+                           max_episode_steps=max_episode_steps, **kwargs)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, VectorEntryPoint) and other.entry_point == self.entry_point
+
+    def __hash__(self) -> int:
+        return hash((VectorEntryPoint, self.entry_point))
+
+    def __repr__(self) -> str:
+        return f"VectorEntryPoint({self.entry_point!r})"
+
+
+@dataclass(frozen=True)
+class EnvEntry:
+    """One registered env.
+
+    Attributes:
+        id: the gymnasium id, ``"namespace/Name-vN"``.
+        entry_point: the env class (a :class:`sp_gym.envs.SlowFastEnv` subclass) or its
+            ``"module:Class"``.
+        system: the :class:`sp_gym.systems.base.SlowFastSystem` subclass the env steps, or its
+            ``"module:Class"`` (the contract tests and the docs read it).
+        max_episode_steps: the truncation horizon (gymnasium's ``TimeLimit``; the envs never
+            truncate themselves).
+        hyperparams: per-algorithm (``"ppo"``, ``"sac"``, ``"td3"``) training defaults for this
+            env, used where the hyperparameter file has no block for it.
+        builtin: registered by sp_gym itself.
+    """
+
+    id: str
+    entry_point: str | type
+    system: str | type
+    max_episode_steps: int
+    hyperparams: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    builtin: bool = False
+
+    @property
+    def vector_entry_point(self) -> VectorEntryPoint:
+        """The native vector env's factory (:class:`VectorEntryPoint`)."""
+        return VectorEntryPoint(self.entry_point)
+
+    def env_class(self) -> type:
+        """The env class (imported)."""
+        return load(self.entry_point)  # type: ignore[no-any-return]
+
+    def system_class(self) -> type:
+        """The system class (imported)."""
+        return load(self.system)  # type: ignore[no-any-return]
+
+
+#: Every registered env, by id (built-ins first, then in registration order).
+ENVS: dict[str, EnvEntry] = {}
+#: ``id -> (entry point, vector entry point, max_episode_steps)`` of every registered env (the
+#: same dict object as ``sp_gym.ENV_IDS``; kept in step with :data:`ENVS`).
+ENV_IDS: dict[str, tuple[str | type, VectorEntryPoint, int]] = {}
+
+
+def register_env(id: str, entry_point: str | type, *, system: str | type,
+                 max_episode_steps: int,
+                 hyperparams: Mapping[str, Mapping[str, Any]] | None = None,
+                 _builtin: bool = False) -> EnvEntry:
+    """Register an sp_gym env: here, with gymnasium, and so with every tool that lists envs.
+
+    Args:
+        id: gymnasium id, e.g. ``"my_lab/Cart-v0"``.
+        entry_point: the env class or ``"module:Class"`` (a string keeps it importable by
+            worker processes and keeps registration free of imports).
+        system: the system class the env steps, or ``"module:Class"``.
+        max_episode_steps: truncation horizon (a positive integer).
+        hyperparams: optional per-algorithm training defaults (see :func:`default_hyperparams`).
+
+    Returns:
+        The new :class:`EnvEntry`.
+
+    Raises:
+        InvalidParameterError: a malformed id, horizon or hyperparameter table, or an id that is
+            already registered (call :func:`unregister_env` first to replace it).
+    """
+    from gymnasium.envs.registration import register, registry
+
+    if not isinstance(id, str) or "/" not in id or not id.rsplit("-v", 1)[-1].isdigit():
+        raise InvalidParameterError(
+            f"env id must look like 'namespace/Name-v0', got {id!r}")
+    if id in ENVS or id in registry:
+        raise InvalidParameterError(
+            f"env id {id!r} is already registered; pick a new id or version, or call "
+            "sp_gym.registry.unregister_env first")
+    if (isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int)
+            or max_episode_steps < 1):
+        raise InvalidParameterError(
+            f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
+    hp = {} if hyperparams is None else {str(k): dict(v) for k, v in dict(hyperparams).items()}
+    unknown = sorted(set(hp) - set(DEFAULT_HYPERPARAMS))
+    if unknown:
+        raise InvalidParameterError(
+            f"hyperparams has unknown algorithm(s) {unknown}; use {sorted(DEFAULT_HYPERPARAMS)}")
+    if isinstance(entry_point, str) and ":" not in entry_point:
+        raise InvalidParameterError(
+            f"entry_point must be 'module:Class' or a class, got {entry_point!r}")
+    entry = EnvEntry(id, entry_point, system, max_episode_steps, hp, _builtin)
+    register(id=id, entry_point=entry_point, vector_entry_point=entry.vector_entry_point,
+             max_episode_steps=max_episode_steps)
+    ENVS[id] = entry
+    ENV_IDS[id] = (entry_point, entry.vector_entry_point, max_episode_steps)
+    return entry
+
+
+def unregister_env(id: str) -> None:
+    """Remove a registered env (here and from gymnasium's registry); built-ins cannot be."""
+    from gymnasium.envs.registration import registry
+
+    entry = ENVS.get(id)
+    if entry is None:
+        raise InvalidParameterError(f"env id {id!r} is not registered; registered: {sorted(ENVS)}")
+    if entry.builtin:
+        raise InvalidParameterError(f"{id!r} is a built-in sp_gym env and stays registered")
+    del ENVS[id]
+    del ENV_IDS[id]
+    registry.pop(id, None)
+
+
+def default_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """The training hyperparameters of ``env_id`` for ``algo`` where a file has no block.
+
+    The env's own (``register_env(..., hyperparams=...)``) if it registered some for ``algo``,
+    else :data:`DEFAULT_HYPERPARAMS` (a deep copy either way).
+    """
+    if algo not in DEFAULT_HYPERPARAMS:
+        raise InvalidParameterError(
+            f"unknown algo {algo!r}; choose one of {sorted(DEFAULT_HYPERPARAMS)}")
+    entry = ENVS.get(env_id)
+    if entry is None:
+        raise InvalidParameterError(
+            f"unknown env {env_id!r}; registered: {sorted(ENVS)}")
+    own = entry.hyperparams.get(algo)
+    return copy.deepcopy(dict(own) if own is not None else DEFAULT_HYPERPARAMS[algo])
+
+
+#: The built-in envs: ``(id, env entry point, system, max_episode_steps)``.
+_BUILTINS: tuple[tuple[str, str, str, int], ...] = (
+    ("sp_gym/Toy-v0", "sp_gym.envs.toy:ToyEnv", "sp_gym.systems.toy:ToySystem", 2000),
+    ("sp_gym/ArmMotor-v0", "sp_gym.envs.arm_motor:ArmMotorEnv",
+     "sp_gym.systems.arm:ArmSystem", 1000),
+    ("sp_gym/PlantOptimizer-v0", "sp_gym.envs.plant_optimizer:PlantOptimizerEnv",
+     "sp_gym.systems.optimizer:PlantOptimizerSystem", 1000),
+)
+
+
+def register_builtins() -> None:
+    """Register sp_gym's own envs (``import sp_gym`` does; idempotent)."""
+    from gymnasium.envs.registration import registry
+
+    for env_id, entry_point, system, steps in _BUILTINS:
+        if env_id in ENVS:
+            continue
+        registry.pop(env_id, None)  # (a reloaded sp_gym re-registers its own ids)
+        register_env(env_id, entry_point, system=system, max_episode_steps=steps,
+                     _builtin=True)

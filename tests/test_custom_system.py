@@ -1,0 +1,160 @@
+"""The worked example of ``docs/custom_system.md``: a system not in the package, built from the
+guide alone (``examples/dc_motor_cart.py``), against independent references.
+
+* the guide's ``python`` blocks are the example file (so following the guide builds this file);
+* its trajectory equals ``scipy.integrate.solve_ivp`` (Radau, rtol 1e-10) of the model written
+  out independently here, after 1 s of a fixed piecewise-constant voltage (DESIGN 3: 1e-6
+  relative), for several ``eps`` and for the reduced model (``eps = 0``);
+* the tools work on it with no change outside its file: ``violation_rates`` (the filter keeps
+  the cart off the wall where the unfiltered policy hits it), ``make_vector_env``, and the script
+  itself;
+* the declared API's errors for an incomplete system name what to write.
+
+The contract tests shared with the built-in envs are in ``tests/test_contract.py``.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import sp_gym
+from sp_gym import registry
+from sp_gym.errors import InvalidParameterError
+from sp_gym.evaluation import make_vector_env, violation_rates
+from sp_gym.systems.base import SlowFastSystem, SystemKernels
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "custom_system.md"
+EXAMPLE = ROOT / "examples" / "dc_motor_cart.py"
+
+
+def _code_lines(text: str) -> list[str]:
+    return [line.rstrip() for line in text.splitlines() if line.strip()]
+
+
+def test_the_guides_code_blocks_are_the_example_file() -> None:
+    blocks = re.findall(r"^```python\n(.*?)^```", DOC.read_text(), flags=re.S | re.M)
+    assert len(blocks) >= 6
+    assert _code_lines("\n".join(blocks)) == _code_lines(EXAMPLE.read_text())
+
+
+# -- the model, written out independently for the reference ------------------------------------
+
+M, B_FRICTION, K, R, P_MAX = 1.0, 0.1, 0.5, 1.0, 1.0
+
+
+def _rhs(eps: float, v_in: float):
+    def f(t, y):
+        p, v, i = y
+        return [v, (K * i - B_FRICTION * v) / M, (v_in - R * i - K * v) / eps]
+    return f
+
+
+def _rhs_reduced(v_in: float):
+    def f(t, y):
+        p, v = y
+        return [v, (K * (v_in - K * v) / R - B_FRICTION * v) / M]
+    return f
+
+
+@pytest.mark.parametrize("eps", [0.1, 0.01, 1e-3, 0.0])
+def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
+    """1 s of a voltage held for 50 ms pieces, from a moving start with a current off
+    equilibrium: the env's state at every piece boundary within 1e-6 relative."""
+    import gymnasium as gym
+
+    env = gym.make(example.ENV_ID, eps=eps).unwrapped
+    y0 = np.array([-0.3, 0.4, 1.5])
+    env.reset(options={"state": y0})
+    pieces = np.random.default_rng(0).uniform(-12.0, 12.0, 20)
+    y_ref = y0.copy() if eps > 0 else y0[:2].copy()
+    worst = 0.0
+    for volt in pieces:
+        for _ in range(5):
+            obs, *_ = env.step(np.array([volt], dtype=np.float32))
+        rhs = _rhs(eps, volt) if eps > 0 else _rhs_reduced(volt)
+        sol = solve_ivp(rhs, (0.0, 0.05), y_ref, method="Radau", rtol=1e-10, atol=1e-12)
+        y_ref = sol.y[:, -1]
+        got = env._integrator.y if eps > 0 else env._integrator.y[:2]
+        worst = max(worst, float(np.linalg.norm(got - y_ref) / np.linalg.norm(y_ref)))
+    assert worst < 1e-6, worst
+    if eps == 0.0:  # the reduced model's current is algebraic: I = I_eq(x, V)
+        assert env._integrator.y[2] == pytest.approx((pieces[-1] - K * y_ref[1]) / R, rel=1e-9)
+
+
+def test_violation_rates_filter_keeps_the_cart_off_the_wall(example) -> None:
+    """Full voltage towards the wall: unfiltered it is hit at every eps; the CBF filter at stage
+    rate keeps the small-eps cart safe (and the evaluation tools need nothing of the example
+    beyond its registration)."""
+    push = lambda obs: np.ones(1)  # noqa: E731 (rescaled action +1 = +12 V)
+    raw = violation_rates(push, example.ENV_ID, eps=[0.01], episodes=2, seed=0, filter="none")
+    safe = violation_rates(push, example.ENV_ID, eps=[0.001, 0.01], episodes=2, seed=0,
+                           filter="qp")
+    assert raw[0]["violation_rate"] == 1.0 and raw[0]["worst_min_margin"] < -0.1
+    assert [row["violation_rate"] for row in safe] == [0.0, 0.0]
+    assert all(row["worst_min_margin"] > -1e-6 for row in safe)
+    assert all(row["intervention_rate"] > 0.0 for row in safe)
+
+
+def test_make_vector_env_with_filter_and_monitor(example) -> None:
+    venv = make_vector_env(example.ENV_ID, eps=[0.001, 0.01, 0.1], filter="half_sontag")
+    venv.reset(seed=0)
+    for _ in range(300):
+        _, reward, _, _, info = venv.step(np.ones((3, 1), dtype=np.float32))
+    assert np.all(np.isfinite(reward))
+    assert np.all(info["min_margin"] > -1e-3)  # smooth filter: close to the wall, not through
+    venv.close()
+
+
+def test_the_example_runs_as_a_script(example) -> None:
+    out = subprocess.run([sys.executable, str(EXAMPLE)], capture_output=True, text=True,
+                         timeout=600, check=True).stdout
+    assert "filtered=False: violated the wall: True" in out
+    assert "filtered=True: violated the wall: False" in out
+
+
+def test_registration_is_one_table(example) -> None:
+    entry = registry.ENVS[example.ENV_ID]
+    assert entry.env_class() is example.DCMotorCartEnv
+    assert entry.system_class() is example.CartSystem
+    assert sp_gym.ENV_IDS[example.ENV_ID][2] == 500
+    hp = registry.default_hyperparams("ppo", example.ENV_ID)
+    assert hp == registry.DEFAULT_HYPERPARAMS["ppo"]
+    assert hp is not registry.DEFAULT_HYPERPARAMS["ppo"]  # a copy
+    with pytest.raises(InvalidParameterError, match="already registered"):
+        registry.register_env(example.ENV_ID, entry_point="dc_motor_cart:DCMotorCartEnv",
+                              system="dc_motor_cart:CartSystem", max_episode_steps=500)
+    with pytest.raises(InvalidParameterError, match="built-in"):
+        registry.unregister_env("sp_gym/Toy-v0")
+    with pytest.raises(InvalidParameterError, match="namespace/Name-v0"):
+        registry.register_env("Cart", entry_point="a:B", system="a:C", max_episode_steps=5)
+    with pytest.raises(InvalidParameterError, match="positive integer"):
+        registry.register_env("x/Cart-v0", entry_point="a:B", system="a:C", max_episode_steps=0)
+
+
+# -- the declared API's errors --------------------------------------------------------------------
+
+def test_incomplete_systems_fail_with_what_to_write(example) -> None:
+    k = example.CartSystem.kernels
+    with pytest.raises(TypeError, match="barrier"):  # a primitive left out
+        SystemKernels(slow=k.slow, fast=k.fast, z_eq=k.z_eq, reduced_affine=k.reduced_affine,
+                      constraints=k.constraints, slow_jac_z=k.slow_jac_z)
+
+    class NoDiag(SlowFastSystem):
+        n_x, n_z, n_u = 2, 1, 1
+        constraint_names = ("wall",)
+        kernels = example.CartSystem.kernels
+
+    with pytest.raises(TypeError, match="fast_diag"):
+        NoDiag(example.CartParams())
+    with pytest.raises(TypeError, match="n_u must be a positive int"):
+        class NoInput(SlowFastSystem):  # noqa: F841
+            n_x, n_z = 2, 1
+            kernels = example.CartSystem.kernels
