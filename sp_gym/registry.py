@@ -6,12 +6,13 @@ Every env, built-in or a researcher's own, is registered here by one call to
 * gymnasium's registry (``gym.make``, ``gym.make_vec(..., vectorization_mode=
   "vector_entry_point")``): :func:`register_env` registers the id with gymnasium, with the
   native vector env :class:`sp_gym.envs.vector.SlowFastVectorEnv` as its vector entry point
-  (a :class:`VectorEntryPoint`; no per-env factory to write);
+  (``"sp_gym.registry:make_vector_<id>"``, a :class:`VectorEntryPoint`; no per-env factory to
+  write);
 * :data:`ENV_IDS` (also ``sp_gym.ENV_IDS``): ``id -> (entry point, vector entry point,
   max_episode_steps)`` of every registered env, the ids the evaluation and training tools accept;
-* :data:`ENVS`: ``id -> EnvEntry`` with the system class and the default training
-  hyperparameters (:func:`default_hyperparams`) used where a hyperparameter file has no block
-  for the env;
+* :data:`ENVS`: ``id -> EnvEntry`` with the system class and the env's training
+  hyperparameter defaults (:func:`default_hyperparams`, used where the shipped hyperparameter
+  files have no block for the env);
 * the test suite's per-env tables (``tests/conftest.py``) and its contract tests, which are
   parametrised over this table.
 
@@ -30,6 +31,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,25 +39,16 @@ from typing import Any
 from sp_gym.errors import InvalidParameterError
 
 __all__ = [
-    "DEFAULT_HYPERPARAMS", "ENVS", "ENV_IDS", "EnvEntry", "VectorEntryPoint",
+    "ALGOS", "DEFAULT_HYPERPARAMS_FROM", "ENVS", "ENV_IDS", "EnvEntry", "VectorEntryPoint",
     "default_hyperparams", "load", "register_builtins", "register_env", "unregister_env",
 ]
 
-#: Default training hyperparameters of an env whose hyperparameter file has no block for it
-#: (per algorithm; see :func:`default_hyperparams`): the small MLP and the settings that train
-#: the built-in toy and plant, a sensible start for a low-dimensional system. Observations and
-#: rewards are normalised (``normalize: true``), so the system's units matter little.
-DEFAULT_HYPERPARAMS: dict[str, dict[str, Any]] = {
-    "ppo": {"n_envs": 4, "normalize": True, "policy": "MlpPolicy", "n_steps": 256,
-            "batch_size": 256, "n_epochs": 10, "learning_rate": 3.0e-4, "gamma": 0.98,
-            "gae_lambda": 0.95, "policy_kwargs": "dict(net_arch=[64, 64], log_std_init=-1.0)"},
-    "sac": {"n_envs": 1, "normalize": True, "policy": "MlpPolicy", "learning_rate": 3.0e-4,
-            "buffer_size": 100000, "batch_size": 256, "gamma": 0.98, "learning_starts": 1000,
-            "policy_kwargs": "dict(net_arch=[64, 64])"},
-    "td3": {"n_envs": 1, "normalize": True, "policy": "MlpPolicy", "learning_rate": 1.0e-3,
-            "buffer_size": 100000, "batch_size": 256, "gamma": 0.98, "learning_starts": 1000,
-            "action_noise_std": 0.1, "policy_kwargs": "dict(net_arch=[64, 64])"},
-}
+#: The algorithms the training tools know (``sp_gym.training``).
+ALGOS: tuple[str, ...] = ("ppo", "sac", "td3")
+#: Whose block of the shipped hyperparameter files an env without its own gets (see
+#: :func:`default_hyperparams`): the toy's, a small MLP tuned on a low-dimensional system with
+#: normalised observations and rewards (PPO), so a sensible start for a new one.
+DEFAULT_HYPERPARAMS_FROM = "sp_gym/Toy-v0"
 
 
 def load(ref: str | Any) -> Any:
@@ -130,9 +123,11 @@ class EnvEntry:
     builtin: bool = False
 
     @property
-    def vector_entry_point(self) -> VectorEntryPoint:
-        """The native vector env's factory (:class:`VectorEntryPoint`)."""
-        return VectorEntryPoint(self.entry_point)
+    def vector_entry_point(self) -> str:
+        """The gymnasium vector entry point, ``"sp_gym.registry:make_vector_<id>"``: a
+        :class:`VectorEntryPoint` under a module attribute of this module (a string, so the spec
+        stays JSON-serialisable, ``EnvSpec.to_json``)."""
+        return f"{__name__}:{_vector_name(self.id)}"
 
     def env_class(self) -> type:
         """The env class (imported)."""
@@ -143,11 +138,28 @@ class EnvEntry:
         return load(self.system)  # type: ignore[no-any-return]
 
 
+def _vector_name(env_id: str) -> str:
+    return "make_vector_" + re.sub(r"[^0-9A-Za-z]", "_", env_id)
+
+
+#: ``make_vector_<id>`` -> :class:`VectorEntryPoint` of every registered env (module attributes,
+#: see :func:`__getattr__`).
+_VECTOR_FACTORIES: dict[str, VectorEntryPoint] = {}
+
+
+def __getattr__(name: str) -> VectorEntryPoint:
+    """``make_vector_<id>``: the vector entry point of a registered env (PEP 562)."""
+    factory = _VECTOR_FACTORIES.get(name)
+    if factory is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return factory
+
+
 #: Every registered env, by id (built-ins first, then in registration order).
 ENVS: dict[str, EnvEntry] = {}
 #: ``id -> (entry point, vector entry point, max_episode_steps)`` of every registered env (the
 #: same dict object as ``sp_gym.ENV_IDS``; kept in step with :data:`ENVS`).
-ENV_IDS: dict[str, tuple[str | type, VectorEntryPoint, int]] = {}
+ENV_IDS: dict[str, tuple[str | type, str, int]] = {}
 
 
 def register_env(id: str, entry_point: str | type, *, system: str | type,
@@ -185,14 +197,20 @@ def register_env(id: str, entry_point: str | type, *, system: str | type,
         raise InvalidParameterError(
             f"max_episode_steps must be a positive integer, got {max_episode_steps!r}")
     hp = {} if hyperparams is None else {str(k): dict(v) for k, v in dict(hyperparams).items()}
-    unknown = sorted(set(hp) - set(DEFAULT_HYPERPARAMS))
+    unknown = sorted(set(hp) - set(ALGOS))
     if unknown:
         raise InvalidParameterError(
-            f"hyperparams has unknown algorithm(s) {unknown}; use {sorted(DEFAULT_HYPERPARAMS)}")
+            f"hyperparams has unknown algorithm(s) {unknown}; use some of {list(ALGOS)}")
     if isinstance(entry_point, str) and ":" not in entry_point:
         raise InvalidParameterError(
             f"entry_point must be 'module:Class' or a class, got {entry_point!r}")
     entry = EnvEntry(id, entry_point, system, max_episode_steps, hp, _builtin)
+    name = _vector_name(id)
+    if name in _VECTOR_FACTORIES:
+        raise InvalidParameterError(
+            f"env id {id!r} maps to the vector entry point {name!r} of another registered id; "
+            "pick an id that differs in more than punctuation")
+    _VECTOR_FACTORIES[name] = VectorEntryPoint(entry_point)
     register(id=id, entry_point=entry_point, vector_entry_point=entry.vector_entry_point,
              max_episode_steps=max_episode_steps)
     ENVS[id] = entry
@@ -211,6 +229,7 @@ def unregister_env(id: str) -> None:
         raise InvalidParameterError(f"{id!r} is a built-in sp_gym env and stays registered")
     del ENVS[id]
     del ENV_IDS[id]
+    _VECTOR_FACTORIES.pop(_vector_name(id), None)
     registry.pop(id, None)
 
 
@@ -218,17 +237,23 @@ def default_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     """The training hyperparameters of ``env_id`` for ``algo`` where a file has no block.
 
     The env's own (``register_env(..., hyperparams=...)``) if it registered some for ``algo``,
-    else :data:`DEFAULT_HYPERPARAMS` (a deep copy either way).
+    else the block of :data:`DEFAULT_HYPERPARAMS_FROM` in the shipped
+    ``sp_gym/training/hyperparams/<algo>.yaml`` (a fresh copy either way).
     """
-    if algo not in DEFAULT_HYPERPARAMS:
-        raise InvalidParameterError(
-            f"unknown algo {algo!r}; choose one of {sorted(DEFAULT_HYPERPARAMS)}")
+    if algo not in ALGOS:
+        raise InvalidParameterError(f"unknown algo {algo!r}; choose one of {list(ALGOS)}")
     entry = ENVS.get(env_id)
     if entry is None:
-        raise InvalidParameterError(
-            f"unknown env {env_id!r}; registered: {sorted(ENVS)}")
+        raise InvalidParameterError(f"unknown env {env_id!r}; registered: {sorted(ENVS)}")
     own = entry.hyperparams.get(algo)
-    return copy.deepcopy(dict(own) if own is not None else DEFAULT_HYPERPARAMS[algo])
+    if own is not None:
+        return copy.deepcopy(dict(own))
+    from pathlib import Path
+
+    import yaml
+
+    file = Path(__file__).with_name("training") / "hyperparams" / f"{algo}.yaml"
+    return dict(yaml.safe_load(file.read_text())[DEFAULT_HYPERPARAMS_FROM])
 
 
 #: The built-in envs: ``(id, env entry point, system, max_episode_steps)``.

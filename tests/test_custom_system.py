@@ -20,6 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -86,7 +87,8 @@ def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
         worst = max(worst, float(np.linalg.norm(got - y_ref) / np.linalg.norm(y_ref)))
     assert worst < 1e-6, worst
     if eps == 0.0:  # the reduced model's current is algebraic: I = I_eq(x, V)
-        assert env._integrator.y[2] == pytest.approx((pieces[-1] - K * y_ref[1]) / R, rel=1e-9)
+        i_eq = (pieces[-1] - K * env._integrator.y[1]) / R
+        assert env._integrator.y[2] == pytest.approx(i_eq, rel=1e-12)
 
 
 def test_violation_rates_filter_keeps_the_cart_off_the_wall(example) -> None:
@@ -125,9 +127,17 @@ def test_registration_is_one_table(example) -> None:
     assert entry.env_class() is example.DCMotorCartEnv
     assert entry.system_class() is example.CartSystem
     assert sp_gym.ENV_IDS[example.ENV_ID][2] == 500
-    hp = registry.default_hyperparams("ppo", example.ENV_ID)
-    assert hp == registry.DEFAULT_HYPERPARAMS["ppo"]
-    assert hp is not registry.DEFAULT_HYPERPARAMS["ppo"]  # a copy
+    spec = gymnasium.spec(example.ENV_ID)
+    assert spec.vector_entry_point == "sp_gym.registry:make_vector_my_lab_DCMotorCart_v0"
+    assert '"vector_entry_point": "sp_gym.registry:make_vector_' in spec.to_json()
+    # training: no block in the shipped files -> the documented default (the toy's block)
+    from sp_gym.training import common
+
+    for algo in registry.ALGOS:
+        hp = common.load_hyperparams(algo, example.ENV_ID)
+        assert hp == common.load_hyperparams(algo, registry.DEFAULT_HYPERPARAMS_FROM)
+        hp["n_envs"] = -1  # a copy: the next call is unchanged
+        assert common.load_hyperparams(algo, example.ENV_ID)["n_envs"] >= 1
     with pytest.raises(InvalidParameterError, match="already registered"):
         registry.register_env(example.ENV_ID, entry_point="dc_motor_cart:DCMotorCartEnv",
                               system="dc_motor_cart:CartSystem", max_episode_steps=500)

@@ -96,7 +96,9 @@ def env_kwargs(hp: dict[str, Any], key: str = "env_kwargs") -> dict[str, Any]:
 
 
 def load_hyperparams(algo: str, env_id: str, path: str | None = None) -> dict[str, Any]:
-    """The per-env block of ``hyperparams/<algo>.yaml`` (or of ``path``)."""
+    """The per-env block of ``hyperparams/<algo>.yaml`` (or of ``path``); for an env the
+    shipped file has no block for (one registered with :func:`sp_gym.registry.register_env`),
+    :func:`sp_gym.registry.default_hyperparams`."""
     if algo not in ALGOS:
         raise InvalidParameterError(f"unknown algo {algo!r}; choose one of {ALGOS}")
     check_env_id(env_id)
@@ -109,6 +111,8 @@ def load_hyperparams(algo: str, env_id: str, path: str | None = None) -> dict[st
         raise InvalidParameterError(f"--hyperparams {file} is not valid yaml: "
                                     f"{' '.join(str(exc).split())}") from None
     if not isinstance(data, dict) or not isinstance(data.get(env_id), dict):
+        if path is None:  # the shipped files: an env registered since gets the defaults
+            return sp_gym.registry.default_hyperparams(algo, env_id)
         raise InvalidParameterError(f"{file} has no hyperparameters for {env_id!r}")
     return dict(data[env_id])
 
