@@ -180,18 +180,25 @@ def register_env(id: str, entry_point: str | type, *, system: str | type,
         The new :class:`EnvEntry`.
 
     Raises:
-        InvalidParameterError: a malformed id, horizon or hyperparameter table, or an id that is
-            already registered (call :func:`unregister_env` first to replace it).
+        InvalidParameterError: a malformed id, horizon or hyperparameter table, or the id of a
+            built-in env (or of one registered with gymnasium directly). Registering an id that
+            :func:`register_env` registered before replaces it, with a warning (as gymnasium
+            does), so that importing a module again is harmless.
     """
     from gymnasium.envs.registration import register, registry
 
     if not isinstance(id, str) or "/" not in id or not id.rsplit("-v", 1)[-1].isdigit():
         raise InvalidParameterError(
             f"env id must look like 'namespace/Name-v0', got {id!r}")
-    if id in ENVS or id in registry:
+    if id in ENVS and ENVS[id].builtin or id in registry and id not in ENVS:
         raise InvalidParameterError(
-            f"env id {id!r} is already registered; pick a new id or version, or call "
-            "sp_gym.registry.unregister_env first")
+            f"env id {id!r} is already registered (by sp_gym or directly with gymnasium); "
+            "pick a new id or version")
+    if id in ENVS:  # as gymnasium does: a module imported again (or reloaded) re-registers
+        import gymnasium as gym
+
+        gym.logger.warn(f"sp_gym.registry: overriding the registered env {id!r}")
+        unregister_env(id)
     if (isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int)
             or max_episode_steps < 1):
         raise InvalidParameterError(

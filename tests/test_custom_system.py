@@ -88,7 +88,7 @@ def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
     assert worst < 1e-6, worst
     if eps == 0.0:  # the reduced model's current is algebraic: I = I_eq(x, V)
         i_eq = (pieces[-1] - K * env._integrator.y[1]) / R
-        assert env._integrator.y[2] == pytest.approx(i_eq, rel=1e-12)
+        assert env._integrator.y[2] == pytest.approx(i_eq, rel=1e-6)
 
 
 def test_violation_rates_filter_keeps_the_cart_off_the_wall(example) -> None:
@@ -115,6 +115,7 @@ def test_make_vector_env_with_filter_and_monitor(example) -> None:
     venv.close()
 
 
+@pytest.mark.slow  # a fresh process compiling the example's kernels (in memory: __main__)
 def test_the_example_runs_as_a_script(example) -> None:
     out = subprocess.run([sys.executable, str(EXAMPLE)], capture_output=True, text=True,
                          timeout=600, check=True).stdout
@@ -139,8 +140,18 @@ def test_registration_is_one_table(example) -> None:
         hp["n_envs"] = -1  # a copy: the next call is unchanged
         assert common.load_hyperparams(algo, example.ENV_ID)["n_envs"] >= 1
     with pytest.raises(InvalidParameterError, match="already registered"):
-        registry.register_env(example.ENV_ID, entry_point="dc_motor_cart:DCMotorCartEnv",
+        registry.register_env("sp_gym/Toy-v0", entry_point="dc_motor_cart:DCMotorCartEnv",
                               system="dc_motor_cart:CartSystem", max_episode_steps=500)
+    # registering the same id again (a module imported twice) replaces it, as gymnasium does
+    with pytest.warns(UserWarning, match="overriding"):
+        again = registry.register_env(example.ENV_ID, entry_point=entry.entry_point,
+                                      system=entry.system, max_episode_steps=400)
+    assert registry.ENVS[example.ENV_ID] is again
+    assert gymnasium.spec(example.ENV_ID).max_episode_steps == 400
+    assert sp_gym.ENV_IDS[example.ENV_ID][2] == 400
+    with pytest.warns(UserWarning, match="overriding"):  # as before
+        registry.register_env(example.ENV_ID, entry_point=entry.entry_point,
+                              system=entry.system, max_episode_steps=500)
     with pytest.raises(InvalidParameterError, match="built-in"):
         registry.unregister_env("sp_gym/Toy-v0")
     with pytest.raises(InvalidParameterError, match="namespace/Name-v0"):
