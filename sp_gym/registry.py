@@ -131,11 +131,11 @@ class EnvEntry:
 
     def env_class(self) -> type:
         """The env class (imported)."""
-        return load(self.entry_point)  # type: ignore[no-any-return]
+        return load(self.entry_point)
 
     def system_class(self) -> type:
         """The system class (imported)."""
-        return load(self.system)  # type: ignore[no-any-return]
+        return load(self.system)
 
 
 def _vector_name(env_id: str) -> str:
@@ -218,7 +218,8 @@ def register_env(id: str, entry_point: str | type, *, system: str | type,
             f"env id {id!r} maps to the vector entry point {name!r} of another registered id; "
             "pick an id that differs in more than punctuation")
     _VECTOR_FACTORIES[name] = VectorEntryPoint(entry_point)
-    register(id=id, entry_point=entry_point, vector_entry_point=entry.vector_entry_point,
+    register(id=id, entry_point=entry_point,  # type: ignore[arg-type]
+             vector_entry_point=entry.vector_entry_point,
              max_episode_steps=max_episode_steps)
     ENVS[id] = entry
     ENV_IDS[id] = (entry_point, entry.vector_entry_point, max_episode_steps)

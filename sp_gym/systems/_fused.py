@@ -54,7 +54,7 @@ if HAVE_NUMBA:
 
         return array_type(rows, cols), codegen
 else:  # pragma: no cover - without numba every kernel runs as Python
-    stack_matrix = py_stack_matrix
+    stack_matrix = py_stack_matrix  # type: ignore[assignment]
 
 
 #: The kernels a system may leave out, and what each defaults to.
@@ -95,7 +95,8 @@ def complete_kernels(declared: SystemKernels, owner: str, n_x: int,
         bindings = {"slow": k.slow, "fast": k.fast, "constraints": k.constraints,
                     "jac_z": k.slow_jac_z,
                     "given_values": k.constraint_values if have_values else k.constraints}
-        compiled = HAVE_NUMBA and all(is_compiled(v) for v in bindings.values())
+        compiled = HAVE_NUMBA and all(v is not None and is_compiled(v)
+                                      for v in bindings.values())
         constants = {"n_x": int(n_x), "n_c": int(n_constraints or 0),
                      "HAVE_VALUES": int(have_values), "COMPILED": int(compiled)}
         shared = {"stack_matrix": "sp_gym.systems._fused:stack_matrix",
