@@ -1,21 +1,26 @@
 """Training throughput: SB3 PPO on Pendulum-v1 against train.py's PPO on the arm, in one run.
 
-    PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--large-n-envs 16]
+    PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--repeats 2]
 
 Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) for:
 
 1. SB3 PPO on ``Pendulum-v1`` (``make_vec_env``: single envs + ``Monitor`` in a
-   ``DummyVecEnv``, ``n_envs`` 4, ``n_steps`` 256, ``batch_size`` 256, 10 epochs, ``[64, 64]``);
-2. ``sp-gym train`` on ``sp_gym/ArmMotor-v0`` through the ``qp`` filter with its own
-   hyperparameters (the same PPO ones, plus ``VecNormalize``, the safety penalty and its
-   callbacks and logging; no evaluation nor checkpoints) with ``--vec dummy``;
-3. the same with ``--vec native`` (the default), the same ``n_envs``;
-4. ``--vec native`` with ``--large-n-envs`` envs (the other hyperparameters unchanged);
+   ``DummyVecEnv``) with the issue's hyperparameters: ``n_envs`` 4, ``n_steps`` 256,
+   ``batch_size`` 256, 10 epochs, ``[64, 64]``;
+2. ``sp-gym train`` on ``sp_gym/ArmMotor-v0`` through the ``qp`` filter with ``--vec dummy`` and
+   the same ``n_envs`` / ``n_steps`` (its other hyperparameters, ``VecNormalize``, the safety
+   penalty, its callbacks and logging; no evaluation nor checkpoints): the earlier default
+   path, "today's train.py" of the issue;
+3. the same with ``--vec native`` (the default path), the same ``n_envs`` and ``n_steps``:
+   the like-for-like comparison with 1;
+4. SB3 PPO on ``Pendulum-v1`` with the ``n_envs`` and ``n_steps`` of the arm's yaml
+   (``sp_gym/training/hyperparams/ppo.yaml``);
+5. ``sp-gym train`` with the yaml's own hyperparameters (``--vec native``);
 
-and the ratios: each arm run against Pendulum, and against ``--vec dummy``. All four run in
-this process, round robin ``--repeats`` times, and each reports its best (least disturbed) run,
-so the ratios share the machine's conditions (on a shared machine, other load only slows runs
-down).
+and the ratios: each arm run against the Pendulum run with the same ``n_envs`` and against
+run 2. All run in this process, round robin ``--repeats`` times, and each reports its best
+(least disturbed) run, so the ratios share the machine's conditions (on a shared machine,
+other load only slows runs down).
 """
 
 from __future__ import annotations
@@ -39,27 +44,27 @@ from sp_gym.training.common import load_hyperparams  # noqa: E402
 ARM = "sp_gym/ArmMotor-v0"
 PPO_KW = {"n_steps": 256, "batch_size": 256, "n_epochs": 10,
           "policy_kwargs": {"net_arch": [64, 64]}}
+#: The issue's baseline: n_envs and n_steps of the arm's yaml before it was tuned for speed.
+BASELINE = {"n_envs": 4, "n_steps": 256}
 
 
-def pendulum(timesteps: int, n_envs: int, seed: int) -> float:
+def pendulum(timesteps: int, n_envs: int, seed: int, n_steps: int = 256) -> float:
     """Steps/s of SB3 PPO on Pendulum-v1."""
     import stable_baselines3 as sb3
     from stable_baselines3.common.env_util import make_vec_env
 
     venv = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=seed)
-    model = sb3.PPO("MlpPolicy", venv, seed=seed, verbose=0, **PPO_KW)
+    model = sb3.PPO("MlpPolicy", venv, seed=seed, verbose=0, **{**PPO_KW, "n_steps": n_steps})
     t0 = time.perf_counter()
     model.learn(timesteps)
     return timesteps / (time.perf_counter() - t0)
 
 
-def arm(timesteps: int, vec: str, n_envs: int | None, seed: int, tmp: Path,
+def arm(timesteps: int, vec: str, override: dict | None, seed: int, tmp: Path,
         tag: str = "") -> float:
     """Steps/s of ``train.py`` on the arm through ``qp`` (``model.learn``'s time, from the run's
-    config.json)."""
-    hp = load_hyperparams("ppo", ARM)
-    if n_envs is not None:
-        hp["n_envs"] = n_envs
+    config.json), with the yaml's hyperparameters updated by ``override``."""
+    hp = {**load_hyperparams("ppo", ARM), **(override or {})}
     name = f"{tag}{vec}_{hp['n_envs']}"
     hp_file = tmp / f"{name}.yaml"
     hp_file.write_text(yaml.safe_dump({ARM: hp}))
@@ -80,37 +85,42 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--timesteps", type=int, default=20_480)
-    p.add_argument("--large-n-envs", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=2, help="round-robin runs of each (best)")
     args = p.parse_args()
     import torch
 
     torch.set_num_threads(1)
-    n_envs = int(load_hyperparams("ppo", ARM)["n_envs"])
+    hp = load_hyperparams("ppo", ARM)
+    own = {"n_envs": int(hp["n_envs"]), "n_steps": int(hp["n_steps"])}
+    t = args.timesteps
     with tempfile.TemporaryDirectory() as tmp:
         # warm-up: load the compiled kernels (and import everything) outside the timings
         arm(1024, "native", None, args.seed, Path(tmp), tag="warmup_")
-        runs = [("SB3 PPO Pendulum-v1 (DummyVecEnv)", n_envs,
-                 lambda r: pendulum(args.timesteps, n_envs, args.seed)),
-                ("train.py ArmMotor-v0 qp --vec dummy", n_envs,
-                 lambda r: arm(args.timesteps, "dummy", None, args.seed, Path(tmp), f"{r}_")),
-                ("train.py ArmMotor-v0 qp --vec native", n_envs,
-                 lambda r: arm(args.timesteps, "native", None, args.seed, Path(tmp), f"{r}_")),
-                ("train.py ArmMotor-v0 qp --vec native", args.large_n_envs,
-                 lambda r: arm(args.timesteps, "native", args.large_n_envs, args.seed, Path(tmp),
-                               f"{r}_"))]
+        runs = [("SB3 PPO Pendulum-v1", BASELINE,
+                 lambda r: pendulum(t, BASELINE["n_envs"], args.seed, BASELINE["n_steps"])),
+                ("train.py ArmMotor-v0 qp --vec dummy", BASELINE,
+                 lambda r: arm(t, "dummy", BASELINE, args.seed, Path(tmp), f"{r}_")),
+                ("train.py ArmMotor-v0 qp --vec native", BASELINE,
+                 lambda r: arm(t, "native", BASELINE, args.seed, Path(tmp), f"{r}_")),
+                ("SB3 PPO Pendulum-v1", own,
+                 lambda r: pendulum(t, own["n_envs"], args.seed, own["n_steps"])),
+                ("train.py ArmMotor-v0 qp (yaml)", own,
+                 lambda r: arm(t, "native", None, args.seed, Path(tmp), f"{r}_yaml_"))]
         best = [0.0] * len(runs)
         for r in range(args.repeats):
             for k, (_, _, run) in enumerate(runs):
                 best[k] = max(best[k], run(r))
-    rows = [(name, n, sps) for (name, n, _), sps in zip(runs, best, strict=True)]
-    pend, dummy = rows[0][2], rows[1][2]
-    print(f"PPO n_steps 256, batch 256, 10 epochs, [64, 64], torch 1 thread, "
-          f"{args.timesteps} steps each, best of {args.repeats}")
-    print(f"{'run':40s} {'n_envs':>6s} {'steps/s':>9s} {'vs Pendulum':>12s} {'vs dummy':>9s}")
-    for name, n, sps in rows:
-        print(f"{name:40s} {n:6d} {sps:9.0f} {sps / pend:11.2f}x {sps / dummy:8.2f}x")
+    pend = {runs[0][1]["n_envs"]: best[0], runs[3][1]["n_envs"]: best[3]}
+    dummy = best[1]
+    print(f"PPO batch 256, 10 epochs, [64, 64], torch 1 thread, {t} steps each, best of "
+          f"{args.repeats}; the yaml: n_envs {own['n_envs']}, n_steps {own['n_steps']}")
+    print(f"{'run':40s} {'n_envs':>6s} {'n_steps':>7s} {'steps/s':>9s} {'vs Pendulum':>12s} "
+          f"{'vs dummy':>9s}")
+    for (name, kw, _), sps in zip(runs, best, strict=True):
+        ratios = "" if name.startswith("SB3") else (
+            f"{sps / pend[kw['n_envs']]:11.2f}x {sps / dummy:8.2f}x")
+        print(f"{name:40s} {kw['n_envs']:6d} {kw['n_steps']:7d} {sps:9.0f} {ratios}")
     return 0
 
 

@@ -55,23 +55,30 @@ def split_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
     ``_key`` mask appears only in the envs the mask selects. Internal keys of the native env's
     same-step autoreset (``final_obs``, ``reset_min_margin*``) are left out.
     """
-    infos: list[dict[str, Any]] = [{} for _ in range(num_envs)]
+    keys: list[str] = []
+    columns: list[Any] = []  # the keys every env gets, as one sequence of num_envs values each
+    partial: list[tuple[str, Any, np.ndarray]] = []  # (key, values, mask) of the others
     for key, value in info.items():
         if key.startswith("_") or key in _INTERNAL_KEYS:
             continue
-        mask = info.get(f"_{key}")
-        if isinstance(value, np.ndarray) and value.ndim == 1:
-            values: Any = value.tolist()
-        elif isinstance(value, np.ndarray) or isinstance(value, (list, tuple)):
+        mask = info.get("_" + key)
+        if isinstance(value, np.ndarray):
+            values: Any = value.tolist() if value.ndim == 1 else list(value)
+        elif isinstance(value, (list, tuple)):
             values = value
         else:  # a scalar shared by every env
             values = [value] * num_envs
-        if mask is None or bool(np.all(mask)):
-            for i in range(num_envs):
-                infos[i][key] = values[i]
+        if mask is None or (mask.all() if isinstance(mask, np.ndarray) else all(mask)):
+            keys.append(key)
+            columns.append(values)
         else:
-            for i in np.flatnonzero(mask):
-                infos[i][key] = values[i]
+            partial.append((key, values, mask))
+    # one dict per env from the columns in one pass (dict(zip) instead of a set per key and env)
+    infos: list[dict[str, Any]] = [dict(zip(keys, row)) for row in zip(*columns)] \
+        if columns else [{} for _ in range(num_envs)]
+    for key, values, mask in partial:
+        for i in np.flatnonzero(mask):
+            infos[i][key] = values[i]
     return infos
 
 

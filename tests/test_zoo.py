@@ -6,8 +6,9 @@
 * the shipped files agree with ``sp_gym/training/hyperparams`` (the algorithm's keywords,
   ``n_envs``, ``normalize``, the penalties) and list the filter stack in ``sp-gym train``'s
   order; ``python -m sp_gym.training.zoo`` prints their paths;
-* ``python -m rl_zoo3.train --algo ppo --env sp_gym/ArmMotor-v0 -n 4096 --conf-file ...`` in a
-  subprocess: the filter ran (interventions in the monitor logs, the callback's
+* ``python -m rl_zoo3.train --algo ppo --env sp_gym/ArmMotor-v0 -n 4096 --conf-file ...
+  -params n_envs:4`` in a subprocess (4 envs, so that each ends an episode): the filter ran
+  (interventions in the monitor logs, the callback's
   ``safety/intervention_rate`` logged) and the saved model and normalisation load.
 """
 
@@ -171,14 +172,14 @@ def test_rl_zoo3_trains_ppo_through_the_filter(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env", "sp_gym/ArmMotor-v0",
            "--gym-packages", "sp_gym", "-n", "4096", "--conf-file", str(conf_file("ppo")),
            "-f", str(tmp_path / "logs"), "--seed", "0", "--eval-freq", "-1",
-           "--device", "cpu", "--n-jobs", "1"]
+           "--device", "cpu", "-params", "n_envs:4"]  # 4 envs: an episode ends in 4096 steps
     res = subprocess.run(cmd, capture_output=True, text=True, env=_env(), cwd=tmp_path,
                          timeout=900)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "safety/" in res.stdout and "intervention_rate" in res.stdout  # the callback logged
     run = tmp_path / "logs" / "ppo" / "sp_gym-ArmMotor-v0_1"
     monitors = sorted(run.glob("*.monitor.csv"))
-    assert len(monitors) == 4  # n_envs of the file
+    assert len(monitors) == 4
     rows = []
     for m in monitors:
         lines = m.read_text().splitlines()

@@ -38,10 +38,11 @@ class SafetyStatsCallback(BaseCallback):
     def _on_step(self) -> bool:
         infos = self.locals.get("infos", [])
         dones = self.locals.get("dones", np.zeros(len(infos), dtype=bool))
-        for i, info in enumerate(infos):
-            self._steps[i] += 1
-            self._intervened[i] += float(info.get("filter/intervened", False))
-            if dones[i] and "safety/violation" in info:
+        self._steps += 1
+        self._intervened += [bool(info.get("filter/intervened", False)) for info in infos]
+        for i in np.flatnonzero(dones):
+            info = infos[i]
+            if "safety/violation" in info:
                 self._violations.append(float(info["safety/violation"]))
                 self._margins.append(float(info["safety/min_margin"]))
                 self._interventions.append(self._intervened[i] / max(self._steps[i], 1))
@@ -79,8 +80,8 @@ class SaveBestStats(BaseCallback):
             os.close(fd)
             parent.eval_env.save(tmp)
             os.replace(tmp, self.out / "best_vecnormalize.pkl")
-        write_json(self.out / "best.json",
-                   {"timesteps": int(self.num_timesteps), "mean_reward": float(parent.best_mean_reward)})
+        write_json(self.out / "best.json", {"timesteps": int(self.num_timesteps),
+                                            "mean_reward": float(parent.best_mean_reward)})
         return True
 
 
