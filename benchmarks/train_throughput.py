@@ -1,6 +1,7 @@
 """Training throughput: SB3 PPO on Pendulum-v1 against train.py's PPO on the arm, in one run.
 
-    PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--repeats 2]
+    PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--repeats 2] \
+        [--n-envs 16] [--n-steps 128]
 
 Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) for:
 
@@ -13,9 +14,10 @@ Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) f
    path, "today's train.py" of the issue;
 3. the same with ``--vec native`` (the default path), the same ``n_envs`` and ``n_steps``:
    the like-for-like comparison with 1;
-4. SB3 PPO on ``Pendulum-v1`` with the ``n_envs`` and ``n_steps`` of the arm's yaml
-   (``sp_gym/training/hyperparams/ppo.yaml``);
-5. ``sp-gym train`` with the yaml's own hyperparameters (``--vec native``);
+4. SB3 PPO on ``Pendulum-v1`` with ``--n-envs`` envs and ``--n-steps`` steps per env and
+   update (default 16 and 128: 2048 samples per update);
+5. ``sp-gym train`` (``--vec native``) with the arm's yaml (``sp_gym/training/hyperparams/
+   ppo.yaml``) but those ``n_envs`` and ``n_steps``;
 
 and the ratios: each arm run against the Pendulum run with the same ``n_envs`` and against
 run 2. All run in this process, round robin ``--repeats`` times, and each reports its best
@@ -86,13 +88,14 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--timesteps", type=int, default=20_480)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-envs", type=int, default=16, help="n_envs of runs 4 and 5")
+    p.add_argument("--n-steps", type=int, default=128, help="n_steps of runs 4 and 5")
     p.add_argument("--repeats", type=int, default=2, help="round-robin runs of each (best)")
     args = p.parse_args()
     import torch
 
     torch.set_num_threads(1)
-    hp = load_hyperparams("ppo", ARM)
-    own = {"n_envs": int(hp["n_envs"]), "n_steps": int(hp["n_steps"])}
+    own = {"n_envs": args.n_envs, "n_steps": args.n_steps}
     t = args.timesteps
     with tempfile.TemporaryDirectory() as tmp:
         # warm-up: load the compiled kernels (and import everything) outside the timings
@@ -105,8 +108,8 @@ def main() -> int:
                  lambda r: arm(t, "native", BASELINE, args.seed, Path(tmp), f"{r}_")),
                 ("SB3 PPO Pendulum-v1", own,
                  lambda r: pendulum(t, own["n_envs"], args.seed, own["n_steps"])),
-                ("train.py ArmMotor-v0 qp (yaml)", own,
-                 lambda r: arm(t, "native", None, args.seed, Path(tmp), f"{r}_yaml_"))]
+                ("train.py ArmMotor-v0 qp --vec native", own,
+                 lambda r: arm(t, "native", own, args.seed, Path(tmp), f"{r}_own_"))]
         best = [0.0] * len(runs)
         for r in range(args.repeats):
             for k, (_, _, run) in enumerate(runs):
@@ -114,7 +117,7 @@ def main() -> int:
     pend = {runs[0][1]["n_envs"]: best[0], runs[3][1]["n_envs"]: best[3]}
     dummy = best[1]
     print(f"PPO batch 256, 10 epochs, [64, 64], torch 1 thread, {t} steps each, best of "
-          f"{args.repeats}; the yaml: n_envs {own['n_envs']}, n_steps {own['n_steps']}")
+          f"{args.repeats}")
     print(f"{'run':40s} {'n_envs':>6s} {'n_steps':>7s} {'steps/s':>9s} {'vs Pendulum':>12s} "
           f"{'vs dummy':>9s}")
     for (name, kw, _), sps in zip(runs, best, strict=True):

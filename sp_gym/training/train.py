@@ -28,6 +28,11 @@ per env). Both build the same wrappers and, with the same seeds, give the same t
 ``--eps-dist`` (a per-episode ``eps``) needs ``--vec dummy`` and is what it defaults to there.
 The evaluation env follows ``--vec`` too.
 
+rl-zoo3 users get the same wrapper stack (filter, monitor, rescaling, penalty; SB3's Monitor
+outermost) and algorithm keywords from the files in :mod:`sp_gym.training.zoo`
+(``python -m rl_zoo3.train ... --conf-file "$(python -m sp_gym.training.zoo ppo)"``), on single
+envs in a ``DummyVecEnv``.
+
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
 (keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
 the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``

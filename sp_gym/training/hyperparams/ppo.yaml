@@ -1,20 +1,9 @@
 # PPO defaults per env (rl-baselines3-zoo style). Actions are rescaled to [-1, 1].
 sp_gym/ArmMotor-v0:
-  # 16 envs on the native vector env (one compiled call steps all of them): benchmarks/
-  # train_throughput.py; n_steps 128 keeps 2048 samples per update (80 minibatch steps)
-  n_envs: 16
+  n_envs: 4
   normalize: true          # VecNormalize (observations and rewards); stats saved with the model
-  # start noise of every episode (training, the periodic evaluation and sp-gym evaluate):
-  # 0.1 rad, so that evaluation episodes differ
-  env_kwargs:
-    init_noise: 0.1
-  # training episodes start anywhere in the safe part of the swing (unsafe starts redrawn):
-  # starts near the upright target let every seed find the target bonus, where from the
-  # bottom alone seed 2 parked short of it
-  train_env_kwargs:
-    init_noise: [3.1, 1.3]
   policy: MlpPolicy
-  n_steps: 128
+  n_steps: 256
   batch_size: 256
   n_epochs: 10
   learning_rate: 3.0e-4
