@@ -316,7 +316,8 @@ def test_plant_exact_optimizer_is_the_qp():
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-@pytest.mark.parametrize(("bad", "shown"), [(math.nan, "nan"), (math.inf, "inf"), (-math.inf, "-inf")],
+@pytest.mark.parametrize(("bad", "shown"),
+                         [(math.nan, "nan"), (math.inf, "inf"), (-math.inf, "-inf")],
                          ids=["nan", "inf", "-inf"])
 def test_nonfinite_actions_raise(env_id, bad, shown):
     env = gym.make(env_id)
@@ -526,8 +527,9 @@ def test_rtol_atol_arguments_equal_set_tolerances() -> None:
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
-@pytest.mark.parametrize(("kwargs", "name"), [({"rtol": -1e-6}, "rtol"), ({"rtol": math.nan}, "rtol"),
-                                              ({"atol": 0.0}, "atol"), ({"atol": "tight"}, "atol")])
+@pytest.mark.parametrize(("kwargs", "name"),
+                         [({"rtol": -1e-6}, "rtol"), ({"rtol": math.nan}, "rtol"),
+                          ({"atol": 0.0}, "atol"), ({"atol": "tight"}, "atol")])
 def test_bad_tolerances_are_clear_errors(env_id: str, kwargs: dict, name: str) -> None:
     with pytest.raises(InvalidParameterError, match=name):
         gym.make(env_id, **kwargs)

@@ -1,8 +1,8 @@
 """Accuracy of sp_gym.integrate against the independent reference (DESIGN 3).
 
 The key acceptance: after 1 s of a fixed piecewise-constant input sequence, the package's
-``Integrator`` with the env defaults (dt = 0.01; minimal sub-steps arm 5, toy 2, plant 2, raised by ``n_substeps`` for small
-eps) agrees with
+``Integrator`` with the env defaults (dt = 0.01; minimal sub-steps arm 5, toy 2, plant 2, raised
+by ``n_substeps`` for small eps) agrees with
 ``reference_models.rollout`` (Radau, rtol 1e-10, atol 1e-12; the plant's projected flow and the
 reduced plant's QP switch integrated mode by mode with events) to 1e-6 relative, for every
 system and eps in {1e-4, 1e-3, 1e-2, 1e-1}, and for eps = 0 (the reduced model).

@@ -104,7 +104,8 @@ def assert_same_traces(a: list[Any], b: list[Any]) -> int:
                         (t, i, key, x[key], y[key])
                 ex, ey = x["episode"], y["episode"]
                 assert (ex["r"], ex["l"]) == (ey["r"], ey["l"])
-                assert {k: ex[k] for k in MONITOR_INFO_KEYS} == {k: ey[k] for k in MONITOR_INFO_KEYS}
+                keys = MONITOR_INFO_KEYS
+                assert {k: ex[k] for k in keys} == {k: ey[k] for k in keys}
             else:
                 assert not any(k in x or k in y for k in MONITOR_INFO_KEYS + ("episode",))
     return ends

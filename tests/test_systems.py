@@ -232,7 +232,8 @@ def test_plant_z_eq_both_multiplier_branches(params):
         np.testing.assert_array_equal(system.fast([u_star, lam], [x], [pi]), 0.0)
 
 
-@pytest.mark.parametrize("system", [s for s in _systems() if not isinstance(s, PlantOptimizerSystem)],
+@pytest.mark.parametrize("system",
+                         [s for s in _systems() if not isinstance(s, PlantOptimizerSystem)],
                          ids=["toy", "arm", "arm-odd"])
 def test_reduced_affine_matches_reduced(system):
     rng = np.random.default_rng(RNG_SEED + 7)

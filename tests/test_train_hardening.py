@@ -1,4 +1,5 @@
-"""Hardening of ``sp-gym train`` and ``sp-gym evaluate`` (``sp_gym.training``) (issue 15, items 2, 5, 6, 10):
+"""Hardening of ``sp-gym train`` and ``sp-gym evaluate`` (``sp_gym.training``; issue 15,
+items 2, 5, 6, 10):
 
 * a finished run directory survives a failing or a second command byte for byte (``--overwrite``
   is the only way to replace it; arguments are validated before anything is deleted);

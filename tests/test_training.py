@@ -245,12 +245,13 @@ def test_yaml_reward_shaping_and_env_kwargs_reach_the_training_envs(tmp_path: Pa
         assert penalty is not None and (penalty.intervention, penalty.violation) == (0.25, 3.0)
     # unfiltered training charges violations only (there is no filter to intervene)
     # ... not the periodic evaluation's env
-    eval_env = train_script.make_vec_env(SimpleNamespace(**{**read_config(out)["args"], "resume": False}),
-                                         hp_set, out, training=False)
+    args = SimpleNamespace(**{**read_config(out)["args"], "resume": False})
+    eval_env = train_script.make_vec_env(args, hp_set, out, training=False)
     assert eval_env.envs[0].unwrapped.init_noise == (0.01, 0.01)
     assert eval_env.envs[0].unwrapped.target_bonus == 0.5
-    rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "none", "--eps", "0.005",
-                                 "--timesteps", "100", "--seed", "0", "--out", str(tmp_path / "r2"),
+    rc, model = train_inprocess(["--env", ARM, "--algo", "ppo", "--filter", "none",
+                                 "--eps", "0.005", "--timesteps", "100", "--seed", "0",
+                                 "--out", str(tmp_path / "r2"),
                                  "--hyperparams", str(hp), "--vec", "dummy", *FAST])
     penalty = _find_wrapper(model.get_env().venv.envs[0], SafetyPenalty)
     assert rc == 0 and (penalty.intervention, penalty.violation) == (0.0, 3.0)

@@ -754,7 +754,8 @@ def test_workers_without_polling_give_the_same_results(monkeypatch):
             runs.append(_rollout(venv, actions, seed=2)[0])
         finally:
             venv.close()
-    runs.append(_rollout(make_vec(ARM, 4, eps=np.array([1e-3, 5e-3, 0.0, 0.02])), actions, seed=2)[0])
+    venv = make_vec(ARM, 4, eps=np.array([1e-3, 5e-3, 0.0, 0.02]))
+    runs.append(_rollout(venv, actions, seed=2)[0])
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
 

@@ -27,7 +27,8 @@ def _reward_batch_kernel(y, a, prm, out):
 
     ``prm = (q_target_1, q_target_2, target_bonus, 1 / (2 sigma^2), w_omega, w_action)``.
     """
-    qt0, qt1, bonus, inv_2sigma_sq, w_omega, w_action = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+    qt0, qt1, bonus, inv_2sigma_sq = prm[0], prm[1], prm[2], prm[3]
+    w_omega, w_action = prm[4], prm[5]
     for i in range(y.shape[0]):
         e1, e2 = y[i, 0] - qt0, y[i, 1] - qt1
         e_sq = e1 * e1 + e2 * e2
@@ -162,15 +163,19 @@ class ArmMotorEnv(SlowFastEnv):
                          violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
                          atol=atol)
         self.q_target = check_float_array("q_target", q_target, (2,), "two finite angles (rad)")
-        widths = [init_noise, init_noise] if np.ndim(init_noise) == 0 else list(np.ravel(init_noise))
+        widths = ([init_noise, init_noise] if np.ndim(init_noise) == 0
+                  else list(np.ravel(init_noise)))
         if len(widths) != 2:
-            raise InvalidParameterError(f"init_noise must be a number or two numbers (rad), got {init_noise!r}")
-        self.init_noise = tuple(check_finite_positive("init_noise", v, allow_zero=True) for v in widths)
+            raise InvalidParameterError(
+                f"init_noise must be a number or two numbers (rad), got {init_noise!r}")
+        self.init_noise = tuple(check_finite_positive("init_noise", v, allow_zero=True)
+                                for v in widths)
         try:
             w_w, w_a = (float(v) for v in reward_weights)
         except (TypeError, ValueError):
             raise InvalidParameterError(
-                f"reward_weights must be two numbers (velocity, effort), got {reward_weights!r}") from None
+                "reward_weights must be two numbers (velocity, effort), "
+                f"got {reward_weights!r}") from None
         self.w_omega = check_finite_positive("reward_weights[0]", w_w, allow_zero=True)
         self.w_action = check_finite_positive("reward_weights[1]", w_a, allow_zero=True)
         self.target_bonus = check_finite_positive("target_bonus", target_bonus, allow_zero=True)

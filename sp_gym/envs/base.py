@@ -159,7 +159,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     # -- public attributes ---------------------------------------------------------------------
     @property
     def constraint_names(self) -> tuple[str, ...]:
-        """Names of the constraints :math:`\\bar h_j`, indexed by ``info["min_margin_constraint"]``."""
+        """Names of the constraints :math:`\\bar h_j`, indexed by
+        ``info["min_margin_constraint"]``."""
         return tuple(self.system.constraint_names)
 
     @property
@@ -194,7 +195,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
             feedback = HOLD
         if not isinstance(feedback, Feedback):
             raise TypeError(
-                f"set_feedback expects an sp_gym.integrate.Feedback or None, got {type(feedback)!r};"
+                "set_feedback expects an sp_gym.integrate.Feedback or None, "
+                f"got {type(feedback)!r};"
                 " wrap a Python callable with sp_gym.integrate.python_feedback"
             )
         self._integrator.set_feedback(feedback)
@@ -307,11 +309,15 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
             self.render()
         return self._observation(), reward, False, False, info
 
+    def _env_name(self) -> str:
+        return self.spec.id if self.spec else type(self).__name__
+
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gym.logger.warn(
                 "You are calling render method without specifying any render mode. "
-                f'Set render_mode at initialization, e.g. gym.make("{self.spec.id if self.spec else type(self).__name__}", render_mode="rgb_array")'
+                f'Set render_mode at initialization, e.g. gym.make("{self._env_name()}", '
+                'render_mode="rgb_array")'
             )
             return None
         from sp_gym.envs.rendering import PygameRenderer

@@ -103,7 +103,8 @@ class PlantOptimizerEnv(SlowFastEnv):
         if optimizer == "exact":
             if eps not in (None, 0, 0.0):
                 raise InvalidParameterError(
-                    f'optimizer="exact" is the eps -> 0 limit; leave eps unset or 0, got eps={eps!r}'
+                    'optimizer="exact" is the eps -> 0 limit; leave eps unset or 0, '
+                    f'got eps={eps!r}'
                 )
             eps = 0.0
         elif eps is None:

@@ -109,7 +109,8 @@ class SlowFastVectorEnv(VectorEnv):
                 f"NEXT_STEP, SAME_STEP), got {autoreset_mode!r}")
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self._same_step = mode is AutoresetMode.SAME_STEP
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        if (isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer))
+                or num_envs < 1):
             raise InvalidParameterError(f"num_envs must be an integer >= 1, got {num_envs!r}")
         if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
             raise InvalidParameterError(f"workers must be an integer >= 1, got {workers!r}")
@@ -130,7 +131,8 @@ class SlowFastVectorEnv(VectorEnv):
                 e = np.full(self.num_envs, e[0])
             if e.shape != (self.num_envs,):
                 raise InvalidParameterError(
-                    f"eps must be a scalar or {self.num_envs} values (one per env), got shape {np.shape(eps)}")
+                    f"eps must be a scalar or {self.num_envs} values (one per env), "
+                    f"got shape {np.shape(eps)}")
             eps_arr = np.array([check_eps(v) for v in e])
             proto = env_cls(eps=float(eps_arr[0]), **kwargs)
         self._proto = proto
@@ -174,7 +176,8 @@ class SlowFastVectorEnv(VectorEnv):
         """Install a stage feedback law (e.g. a compiled CBF filter) in every env."""
         feedback = HOLD if feedback is None else feedback
         if not isinstance(feedback, Feedback):
-            raise TypeError(f"set_feedback expects an sp_gym.integrate.Feedback or None, got {type(feedback)!r}")
+            raise TypeError("set_feedback expects an sp_gym.integrate.Feedback or None, "
+                            f"got {type(feedback)!r}")
         _, batch = get_stepper(self.system, feedback)
         if batch is None:
             raise TypeError("the vector env needs a compiled feedback law (numba); "
@@ -269,7 +272,8 @@ class SlowFastVectorEnv(VectorEnv):
         if self._pool is not None:
             self._pool.sync()
         if seed is not None:
-            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, int) else list(seed)
+            seeds = ([seed + i for i in range(self.num_envs)] if isinstance(seed, int)
+                     else list(seed))
             if len(seeds) != self.num_envs:
                 raise InvalidParameterError(f"need {self.num_envs} seeds, got {len(seeds)}")
             self._rngs = [self._rngs[i] if s is None else seeding.np_random(s)[0]
@@ -278,11 +282,13 @@ class SlowFastVectorEnv(VectorEnv):
         state = options.pop("state", None)
         if options:
             raise UnknownArgumentError(
-                f"SlowFastVectorEnv.reset got unknown option(s) {sorted(options)}; the only option is 'state'")
+                f"SlowFastVectorEnv.reset got unknown option(s) {sorted(options)}; "
+                "the only option is 'state'")
         if state is not None:
             st = np.asarray(state, dtype=np.float64)
             if st.shape != self.Y.shape or not np.all(np.isfinite(st)):
-                raise InvalidParameterError(f"options['state'] must be finite with shape {self.Y.shape}")
+                raise InvalidParameterError(
+                    f"options['state'] must be finite with shape {self.Y.shape}")
             for i in range(self.num_envs):
                 self.Y[i] = self._proto._prepare_state(st[i], float(self.eps[i]))
         else:
@@ -312,7 +318,8 @@ class SlowFastVectorEnv(VectorEnv):
         return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which,
                 "cost": cost, "h": hs}
 
-    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+    def step(self, actions: Any
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset is not None:
             self._refuse_step()
         A = np.asarray(actions, dtype=np.float64)
@@ -322,12 +329,14 @@ class SlowFastVectorEnv(VectorEnv):
                 A = A.reshape(shape)
             else:
                 raise InvalidActionError(
-                    f"actions must have shape {shape} (num_envs, action dim), got {np.shape(actions)}")
+                    f"actions must have shape {shape} (num_envs, action dim), "
+                    f"got {np.shape(actions)}")
         # a finite sum means finite entries (NaN and inf propagate); an overflowing sum of
         # finite values falls through to the exact test
         if not math.isfinite(float(A.sum())) and not np.all(np.isfinite(A)):
             bad = np.flatnonzero(~np.all(np.isfinite(A), axis=1))
-            raise InvalidActionError(f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
+            raise InvalidActionError(
+                f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
         resetting = self._prev_done.copy()
         active = ~resetting
         self._Y_prev[:] = self.Y

@@ -1,4 +1,5 @@
-r"""A plant driven by a primal-dual optimisation algorithm (paper "Suboptimal Safe Control", DESIGN 4.3).
+r"""A plant driven by a primal-dual optimisation algorithm (paper "Suboptimal Safe Control",
+DESIGN 4.3).
 
 Plant :math:`\dot x = u`, constraints :math:`\bar h_1 = x - x_{lo}`, :math:`\bar h_2 = x_{hi} - x`,
 barrier :math:`h = -\frac1\rho\ln(e^{-\rho\bar h_1} + e^{-\rho\bar h_2})`. The fast state

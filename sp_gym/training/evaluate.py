@@ -36,7 +36,8 @@ COLUMNS = ("filter", "eps", "episodes", "violations", "violation_rate", "ci_low"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--model", required=True, help="run directory written by train.py")
     p.add_argument("--eps-grid", default="0.001:0.035:10", help="start:stop:count or a comma list")
     p.add_argument("--episodes", type=int, default=50)
@@ -83,7 +84,8 @@ def load_run(run: Path, which: str = "final"):
     import stable_baselines3 as sb3
 
     algo = config["args"]["algo"]
-    model = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo].load(str(model_path), device="cpu")
+    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+    model = cls.load(str(model_path), device="cpu")
     transform = None
     if config["hyperparams"].get("normalize"):
         from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -98,12 +100,14 @@ def load_run(run: Path, which: str = "final"):
 
 
 def table(rows: list[dict]) -> str:
-    head = "| filter | eps | violation rate [95% CI] | success | mean return | worst margin | interventions |"
+    head = ("| filter | eps | violation rate [95% CI] | success | mean return | worst margin "
+            "| interventions |")
     lines = [head, "|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['filter']} | {r['eps']:.4g} | {r['violation_rate']:.2f} "
                      f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}] | {r['success_rate']:.2f} | "
-                     f"{r['mean_return']:.1f} | {r['worst_min_margin']:.4f} | {r['intervention_rate']:.3f} |")
+                     f"{r['mean_return']:.1f} | {r['worst_min_margin']:.4f} | "
+                     f"{r['intervention_rate']:.3f} |")
     return "\n".join(lines)
 
 
@@ -118,7 +122,8 @@ def plot(rows: list[dict], path: Path) -> None:
         rs = [r for r in rows if r["filter"] == f]
         e = [r["eps"] for r in rs]
         v = [r["violation_rate"] for r in rs]
-        err = [[r["violation_rate"] - r["ci_low"] for r in rs], [r["ci_high"] - r["violation_rate"] for r in rs]]
+        err = [[r["violation_rate"] - r["ci_low"] for r in rs],
+               [r["ci_high"] - r["violation_rate"] for r in rs]]
         ax.errorbar(e, v, yerr=err, marker="o", capsize=3, label=f"filter={f}")
     ax.set_xlabel("eps")
     ax.set_ylabel("violation rate (Wilson 95%)")

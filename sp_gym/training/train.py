@@ -35,7 +35,8 @@ envs in a ``DummyVecEnv``.
 
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
 (keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
-the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution), ``intervention_penalty`` and ``violation_penalty``
+the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution),
+``intervention_penalty`` and ``violation_penalty``
 (:class:`sp_gym.wrappers.SafetyPenalty`, training reward only: SB3's Monitor, hence
 ``rollout/ep_rew_mean``, sees the shaped reward; ``evaluate.py`` reports the task reward),
 ``action_noise_std`` (TD3), and
@@ -74,7 +75,8 @@ from sp_gym.wrappers import MONITOR_INFO_KEYS, SafetyPenalty, parse_eps_dist
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="sp_gym/ArmMotor-v0")
     p.add_argument("--algo", default="ppo", choices=ALGOS)
     p.add_argument("--eps", type=float, default=0.005, help="timescale parameter (fixed)")
@@ -84,10 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timesteps", type=int, default=400_000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--hyperparams", default=None, help="yaml file (default: the hyperparams/ALGO.yaml shipped in sp_gym.training)")
+    p.add_argument("--hyperparams", default=None,
+                   help="yaml file (default: the hyperparams/ALGO.yaml shipped in sp_gym.training)")
     p.add_argument("--checkpoint-freq", type=int, default=50_000,
                    help="env steps between checkpoints (0: none)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: faster on 2 cores)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: faster on 2 cores)")
     p.add_argument("--eval-freq", type=int, default=100_000,
                    help="env steps between evaluations of the deterministic policy (0: none); "
                         "the best one is kept as best_model.zip")
@@ -126,7 +130,8 @@ def resolve_vec(args: argparse.Namespace) -> str:
 EVAL_SEED_OFFSET = 500_000
 
 
-def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, training: bool = True) -> Any:
+def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
+                 training: bool = True) -> Any:
     """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``), or with
     ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``);
     a native vector env (:func:`sp_gym.sb3.make_sb3_vec_env`) or a ``DummyVecEnv`` of single
@@ -134,7 +139,8 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path, traini
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if args.filter != "none" else 0.0,
+    filtered = args.filter != "none"
+    penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if filtered else 0.0,
                "violation": float(hp.get("violation_penalty", 0.0))}
     n_envs = int(hp.get("n_envs", 1)) if training else 1
     if resolve_vec(args) == "native":
@@ -181,7 +187,8 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
         kwargs["policy_kwargs"] = eval(kwargs["policy_kwargs"], {"dict": dict})  # noqa: S307
     if "action_noise_std" in hp:
         n = venv.action_space.shape[0]
-        kwargs["action_noise"] = NormalActionNoise(np.zeros(n), float(hp["action_noise_std"]) * np.ones(n))
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(n),
+                                                   float(hp["action_noise_std"]) * np.ones(n))
     cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
     return cls(hp.get("policy", "MlpPolicy"), venv, seed=args.seed, verbose=0,
                tensorboard_log=str(out / "tb"), **kwargs)
@@ -218,7 +225,8 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
     n_envs = int(hp.get("n_envs", 1))
     cb = ResumableEvalCallback(eval_env, callback_on_new_best=SaveBestStats(out),
                                n_eval_episodes=args.eval_episodes,
-                               eval_freq=max(args.eval_freq // n_envs, 1), best_model_save_path=str(out),
+                               eval_freq=max(args.eval_freq // n_envs, 1),
+                               best_model_save_path=str(out),
                                log_path=str(out), deterministic=True, verbose=0, resume=args.resume)
     best = out / "best.json"
     if args.resume and best.exists():
@@ -388,7 +396,8 @@ def run(argv: list[str] | None = None) -> int:
               "argv": list(argv) if argv is not None else sys.argv[1:]}
     venv = make_vec_env(args, hp, out)
     if hp.get("normalize"):
-        stats = None if ckpt is None else ckpt.with_name(ckpt.stem.replace("model_", "model_vecnormalize_", 1) + ".pkl")
+        stats = None if ckpt is None else ckpt.with_name(
+            ckpt.stem.replace("model_", "model_vecnormalize_", 1) + ".pkl")
         if stats is not None and stats.exists():
             venv = VecNormalize.load(str(stats), venv)
         else:
@@ -429,7 +438,8 @@ def run(argv: list[str] | None = None) -> int:
     config["train_seconds"] = round(time.time() - t0, 1)
     config["num_timesteps"] = int(model.num_timesteps)
     write_json(out / "config.json", config)
-    print(f"saved {out / 'model.zip'} after {model.num_timesteps} steps ({config['train_seconds']} s)")
+    print(f"saved {out / 'model.zip'} after {model.num_timesteps} steps "
+          f"({config['train_seconds']} s)")
     return 0
 
 

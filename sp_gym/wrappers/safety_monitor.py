@@ -83,7 +83,8 @@ class SafetyMonitor(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
             self._min_index = int(info["min_margin_constraint"])
         return obs, info
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray
+             ) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._steps += 1
         if info["cost"] > 0.0:

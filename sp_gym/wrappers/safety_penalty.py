@@ -48,15 +48,18 @@ class SafetyPenalty(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
 
     def __init__(self, env: gym.Env[np.ndarray, np.ndarray], intervention: float = 0.0,
                  violation: float = 0.0) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, intervention=intervention, violation=violation)
+        gym.utils.RecordConstructorArgs.__init__(self, intervention=intervention,
+                                                 violation=violation)
         gym.Wrapper.__init__(self, env)
         self.intervention = check_finite_positive("intervention", intervention, allow_zero=True)
         self.violation = check_finite_positive("violation", violation, allow_zero=True)
         if self.intervention > 0.0 and not _has_filter(env):
-            raise TypeError("SafetyPenalty(intervention > 0) needs an env wrapped by CBFSafetyFilter "
+            raise TypeError("SafetyPenalty(intervention > 0) needs an env wrapped by "
+                            "CBFSafetyFilter "
                             f"(it reads info['filter/intervened']), got {env}")
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray
+             ) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         penalty = 0.0
         if info.get("filter/intervened", False):
