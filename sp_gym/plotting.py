@@ -103,9 +103,11 @@ def arm_figures(res: SweepResult, path: Path) -> Path:
     Q1, Q2 = np.meshgrid(q1, q2)
     worst = np.empty_like(Q1)
     c = np.empty(arm.n_constraints)
+    values = arm.kernels.constraint_values
+    assert values is not None, "completed kernels always have constraint_values"
     for i in range(Q1.shape[0]):
         for j in range(Q1.shape[1]):
-            arm.kernels.constraint_values(np.radians([Q1[i, j], Q2[i, j], 0.0, 0.0]), arm.p, c)
+            values(np.radians([Q1[i, j], Q2[i, j], 0.0, 0.0]), arm.p, c)
             worst[i, j] = c.min()
     axes[2].contourf(Q1, Q2, worst, levels=[-1e9, 0.0], colors=["#f4a6a6"])
     axes[2].set_xlabel("q1 (deg)")

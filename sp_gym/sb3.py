@@ -115,7 +115,7 @@ def _sb3_class() -> type:
         raise ImportError("sp_gym.sb3 needs stable-baselines3: pip install 'sp_gym[train]'"
                           ) from exc
 
-    class SB3VecEnv(VecEnv):  # type: ignore[misc,valid-type]
+    class SB3VecEnv(VecEnv):
         """An SB3 ``VecEnv`` over a (wrapped) native vector env in ``same_step`` autoreset mode.
 
         Args:
@@ -169,7 +169,7 @@ def _sb3_class() -> type:
                     "resets all envs together); reset the gymnasium vector env with "
                     "options={'state': Y} instead")
             if any(s is not None for s in self._seeds):
-                obs, info = self.venv.reset(seed=list(self._seeds))
+                obs, info = self.venv.reset(seed=list(self._seeds))  # type: ignore[arg-type]
             else:
                 obs, info = self.venv.reset()
             self._reset_seeds()
@@ -198,7 +198,7 @@ def _sb3_class() -> type:
             self._ep_len += 1
             if dones.any():
                 final = info["final_obs"]
-                for i in np.flatnonzero(dones):
+                for i in np.flatnonzero(dones).tolist():
                     infos[i]["terminal_observation"] = final[i].copy()
                     if self.episode_stats:
                         self._end_episode(i, infos[i])
@@ -266,7 +266,7 @@ def _sb3_class() -> type:
                 holder = self._holder(attr_name)
             except AttributeError:
                 holder = self.venv
-            current = getattr(holder, attr_name, None)
+            current: Any = getattr(holder, attr_name, None)
             if self._per_env(current):
                 current[idx] = value
                 return

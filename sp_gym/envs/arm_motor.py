@@ -188,10 +188,12 @@ class ArmMotorEnv(SlowFastEnv):
         n1, n2 = self.init_noise
         y = np.zeros(6)
         margins = np.empty(self.system.n_constraints)
+        values = self.system.kernels.constraint_values
+        assert values is not None, "completed kernels always have constraint_values"
         for _ in range(_MAX_START_DRAWS):
             y[0] = rng.uniform(0.0, n1) if n1 > 0 else 0.0
             y[1] = rng.uniform(-n2, n2) if n2 > 0 else 0.0
-            self.system.kernels.constraint_values(y[:4], self.system.p, margins)
+            values(y[:4], self.system.p, margins)
             if margins.min() >= 0.0:
                 return y
         raise InvalidParameterError(

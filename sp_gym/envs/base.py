@@ -67,7 +67,9 @@ def quadratic_reward_kernel(y, a, prm, out):
 def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, float]:
     """``(min_j hbar_j(x), argmin j, h(x))`` at one state (the reset ``info``)."""
     margins = np.empty(system.n_constraints)
-    system.kernels.constraint_values(x, system.p, margins)
+    values = system.kernels.constraint_values
+    assert values is not None, "completed kernels always have constraint_values"
+    values(x, system.p, margins)
     j = int(np.argmin(margins))
     return float(margins[j]), j, system.barrier(x)[0]
 
@@ -108,7 +110,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     ========================= ===============================================================
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+    metadata: ClassVar[dict[str, Any]] = {  # type: ignore[misc]
+        "render_modes": ["human", "rgb_array"], "render_fps": 50}
     #: Whether :class:`sp_gym.wrappers.CBFSafetyFilter` applies: the action is the input of the
     #: reduced model (``False`` where the env's fast system is itself the filter, as for
     #: ``PlantOptimizer-v0``, whose action is the optimiser's desired input).
@@ -140,7 +143,8 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"got {render_mode!r}"
             )
         self.render_mode = render_mode
-        self.metadata = dict(self.metadata, render_fps=max(1, round(1.0 / self.dt)))
+        self.metadata = dict(self.metadata,  # type: ignore[misc]
+                             render_fps=max(1, round(1.0 / self.dt)))
         self._integrator = Integrator(system, self.eps, self.dt, self.substeps, rtol=rtol,
                                       atol=atol)
         self._y_prev = np.zeros_like(self._integrator.y)

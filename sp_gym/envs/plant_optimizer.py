@@ -131,7 +131,9 @@ class PlantOptimizerEnv(SlowFastEnv):
     def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         if eps == 0.0:  # the reduced model: z is the QP's KKT point for pi_des = u(0)
             y = y.copy()
-            y[1:] = self.system.qp_solution(y[0], y[1])
+            system = self.system
+            assert isinstance(system, PlantOptimizerSystem)
+            y[1:] = system.qp_solution(y[0], y[1])
         return y
 
     #: reward weights ``(w_e, w_a)``: ``r = -(w_e (x - x_target)^2 + w_a a^2)``

@@ -122,8 +122,9 @@ class SlowFastVectorEnv(VectorEnv):
         if kwargs.get("render_mode") is not None:
             raise InvalidParameterError("the native vector envs do not render; use a single env")
         self.num_envs = int(num_envs)
-        proto = env_cls(**kwargs) if eps is None else None
+        proto: SlowFastEnv
         if eps is None:
+            proto = env_cls(**kwargs)
             eps_arr = np.full(self.num_envs, proto.eps)
         else:
             e = np.asarray(eps, dtype=np.float64).reshape(-1)
@@ -218,7 +219,8 @@ class SlowFastVectorEnv(VectorEnv):
                 shared[:] = ctx
                 ctx = shared
                 out_rows = self._pool.array("OUT", out_rows.shape)
-                calls = [(ref, batch, ("Y", "A", "CTX", "active", "OUT"))]
+                calls: list[tuple[str, Any, tuple[str, ...]]] = [
+                    (ref, batch, ("Y", "A", "CTX", "active", "OUT"))]
                 if lanes is not None:  # the lane-parallel path, then the generic one for the rest
                     calls = [(lanes[2], lanes[0],
                               ("Y", "A", "CTX", "active", "OUT", "lane_ok", "fallback")),
@@ -252,6 +254,12 @@ class SlowFastVectorEnv(VectorEnv):
         if not is_compiled(kernel):
             return None
         return kernel, _codegen.resolve(f"{module}:lane_params_ok"), f"{module}:step_batch_hold"
+
+    @property
+    def prototype(self) -> SlowFastEnv:
+        """A single env built with the same arguments (first ``eps``): what every env shares, its
+        system, spaces, input bounds and ``supports_cbf_filter``. It is never stepped."""
+        return self._proto
 
     @property
     def feedback_stats(self) -> np.ndarray:
@@ -394,7 +402,7 @@ class SlowFastVectorEnv(VectorEnv):
             info["V"][nonfinite] = np.nan
         if resetting.any():
             for i in np.flatnonzero(resetting):
-                self._reset_one(i)
+                self._reset_one(int(i))
             self._steps[resetting] = 0
             rinfo = self._reset_info(resetting)
             rewards[resetting] = 0.0
@@ -412,7 +420,7 @@ class SlowFastVectorEnv(VectorEnv):
         if done.any():  # SAME_STEP: reset the envs that ended now
             info["final_obs"] = obs.copy()
             for i in np.flatnonzero(done):
-                self._reset_one(i)
+                self._reset_one(int(i))
             self._steps[done] = 0
             rinfo = self._reset_info(done)
             info["reset_min_margin"] = rinfo["min_margin"]

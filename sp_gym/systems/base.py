@@ -269,7 +269,7 @@ class SlowFastSystem(ABC):
             if not isinstance(declared, SystemKernels):
                 raise TypeError(f"{cls.__name__}.kernels must be a SystemKernels, got "
                                 f"{type(declared).__name__}")
-            cls.kernels = _CompletedKernels(declared)  # type: ignore[misc,assignment]
+            cls.kernels = _CompletedKernels(declared)  # type: ignore[assignment]
         if "kernels" in cls.__dict__:  # a concrete system: its dimensions must be declared
             for dim in ("n_x", "n_z", "n_u"):
                 value = getattr(cls, dim)
@@ -385,7 +385,7 @@ class SlowFastSystem(ABC):
         return f"{type(self).__name__}({self.params!r})"
 
     def __eq__(self, other: object) -> bool:
-        return type(other) is type(self) and other.params == self.params  # type: ignore[attr-defined]
+        return type(other) is type(self) and other.params == self.params
 
     def __hash__(self) -> int:
         return hash((type(self), self.params))

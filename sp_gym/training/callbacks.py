@@ -27,8 +27,8 @@ class SafetyStatsCallback(BaseCallback):
         self._violations: deque[float] = deque(maxlen=window)
         self._margins: deque[float] = deque(maxlen=window)
         self._interventions: deque[float] = deque(maxlen=window)
-        self._steps = None
-        self._intervened = None
+        self._steps = np.zeros(0)  # per env, sized at the start of training
+        self._intervened = np.zeros(0)
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
@@ -74,7 +74,8 @@ class SaveBestStats(BaseCallback):
         from stable_baselines3.common.vec_env import VecNormalize
 
         parent = self.parent  # the EvalCallback
-        assert parent is not None, "SaveBestStats must be EvalCallback's callback_on_new_best"
+        assert isinstance(parent, EvalCallback), (
+            "SaveBestStats must be EvalCallback's callback_on_new_best")
         if isinstance(parent.eval_env, VecNormalize):
             fd, tmp = tempfile.mkstemp(dir=self.out, suffix=".tmp")
             os.close(fd)
@@ -110,7 +111,7 @@ class ResumableEvalCallback(EvalCallback):
 
     def _on_step(self) -> bool:
         result = super()._on_step()
-        if self._final_npz is not None:
+        if self._final_npz is not None and self.log_path is not None:
             partial = Path(self.log_path + ".npz")
             if partial.exists():
                 os.replace(partial, self._final_npz)

@@ -16,7 +16,9 @@ import argparse
 import csv
 import io
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from sp_gym.errors import InvalidParameterError
 from sp_gym.evaluation import FILTERS, make_env, parse_eps_grid, violation_rates
@@ -84,7 +86,7 @@ def load_run(run: Path, which: str = "final"):
     import stable_baselines3 as sb3
 
     algo = config["args"]["algo"]
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+    cls: Any = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
     model = cls.load(str(model_path), device="cpu")
     transform = None
     if config["hyperparams"].get("normalize"):
@@ -134,12 +136,12 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """The command line: bad input prints one line ``evaluate.py: error: ...`` and returns 2."""
     return run_cli("evaluate.py", evaluate, argv)
 
 
-def evaluate(argv: list[str] | None = None) -> int:
+def evaluate(argv: Sequence[str] | None = None) -> int:
     """Evaluate (see the module docstring); raises :class:`sp_gym.errors.SPGymError` on bad
     input."""
     args = build_parser().parse_args(argv)

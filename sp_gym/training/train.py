@@ -51,6 +51,7 @@ import os
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -370,12 +371,12 @@ def prepare_run_dir(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> 
     return ckpt
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """The command line: bad input prints one line ``train.py: error: ...`` and returns 2."""
     return run_cli("train.py", run, argv)
 
 
-def run(argv: list[str] | None = None) -> int:
+def run(argv: Sequence[str] | None = None) -> int:
     """Train (see the module docstring); raises :class:`sp_gym.errors.SPGymError` on bad input,
     before anything in ``--out`` is written or deleted."""
     args = build_parser().parse_args(argv)
@@ -392,7 +393,7 @@ def run(argv: list[str] | None = None) -> int:
     ckpt = prepare_run_dir(args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     # "vec": the vector env the run used (args.vec is None when --vec was not given)
-    config = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
+    config: dict[str, Any] = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:]}
     venv = make_vec_env(args, hp, out)
     if hp.get("normalize"):
@@ -405,7 +406,7 @@ def run(argv: list[str] | None = None) -> int:
     if ckpt is not None:
         import stable_baselines3 as sb3
 
-        cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+        cls: Any = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
         model = cls.load(str(ckpt), env=venv, tensorboard_log=str(out / "tb"))
         buf = ckpt.with_name(ckpt.stem.replace("model_", "model_replay_buffer_", 1) + ".pkl")
         if buf.exists() and hasattr(model, "load_replay_buffer"):
@@ -426,11 +427,11 @@ def run(argv: list[str] | None = None) -> int:
     callbacks.append(SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)))
     if args.eval_freq > 0:
         callbacks.append(eval_callback(args, hp, out, venv))
-    callbacks = CallbackList(callbacks)
+    callback_list = CallbackList(callbacks)
     remaining = args.timesteps - model.num_timesteps
     t0 = time.time()
     if remaining > 0:
-        model.learn(remaining, callback=callbacks, reset_num_timesteps=ckpt is None,
+        model.learn(remaining, callback=callback_list, reset_num_timesteps=ckpt is None,
                     progress_bar=not args.no_progress_bar)
     model.save(str(out / "model.zip"))
     if hp.get("normalize"):

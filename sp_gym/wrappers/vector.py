@@ -14,8 +14,6 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import (
-    N_STATS,
-    OUT_STATS,
     STAT_EVALS,
     STAT_FALLBACK,
     STAT_INFEASIBLE,
@@ -48,7 +46,7 @@ class VectorCBFSafetyFilter(VectorWrapper):
                  u_min: Any = None) -> None:
         super().__init__(env)
         base = _base(env, "VectorCBFSafetyFilter")
-        if not getattr(base._proto, "supports_cbf_filter", True):
+        if not base.prototype.supports_cbf_filter:
             raise TypeError("VectorCBFSafetyFilter: this env's fast system is itself the filter")
         if method not in METHODS:
             raise InvalidParameterError(
@@ -56,15 +54,15 @@ class VectorCBFSafetyFilter(VectorWrapper):
         _, self.alpha, self.eta, self.sigma = check_filter_args(base.system, method, alpha, eta,
                                                                 sigma)
         self.method = method
-        self.u_min, self.u_max = resolve_bounds(base._proto, u_min, u_max)
+        self.u_min, self.u_max = resolve_bounds(base.prototype, u_min, u_max)
         self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma,
                                          u_min=self.u_min, u_max=self.u_max)
         base.set_feedback(self._feedback)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rew, term, trunc, info = self.env.step(actions)
-        base = self.env.unwrapped
-        st = base._out[:, OUT_STATS:OUT_STATS + N_STATS]  # feedback statistics of this step
+        base = _base(self.env, "VectorCBFSafetyFilter")
+        st = base.feedback_stats  # feedback statistics of this step
         status = worst_status(st)
         n = base.num_envs
         add = {
