@@ -14,6 +14,7 @@ MODULES = [
     "sp_gym.wrappers.random_eps",
     "sp_gym.wrappers.safe_rl",
     "sp_gym.sb3",
+    "sp_gym.training.zoo",
 ]
 
 
