@@ -3,9 +3,13 @@ r"""Lane-parallel (SIMD) step of many arms under a held input: the vector env's 
 :func:`step_batch_hold` has the signature of the generated ``step_batch`` (see
 :mod:`sp_gym._stepper_template`) plus two masks, and gives the *same numbers*: it runs the same
 ETDRK4 scheme with the same fixed sub-steps, the same operations in the same order, on the
-arm's one copy of the physics (:func:`sp_gym.systems.arm.accel_scalars`,
-:func:`~sp_gym.systems.arm.joint_limit_values`, :func:`~sp_gym.systems.arm.obstacle_value`,
-:func:`sp_gym._fastmath.sincos_lanes`), and the tests compare the two for equality.
+arm's one copy of the physics (:func:`sp_gym.systems.arm.accel_scalars`, the motor's
+:func:`~sp_gym.systems.arm.motor_torque` and :func:`~sp_gym.systems.arm.motor_voltage_balance`,
+``B`` from :func:`~sp_gym.systems.arm.input_gain`, :func:`~sp_gym.systems.arm.joint_limit_values`,
+:func:`~sp_gym.systems.arm.obstacle_distance`, :func:`sp_gym._fastmath.sincos_lanes`) and the
+one copy of the scheme (:func:`sp_gym.integrate.etd_stage`, :func:`~sp_gym.integrate.etd_combine`,
+:func:`~sp_gym.integrate.rk4_increment` and the end-of-step
+:func:`~sp_gym.integrate.fast_offset_energy`), and the tests compare the two for equality.
 
 What differs is the loop order. The generic stepper integrates one env over its whole control
 step, then the next: its inner loops run over 4 slow and 2 fast components, too short for the
@@ -30,7 +34,19 @@ import numpy as np
 
 from sp_gym._fastmath import in_reduce_range, sincos_lanes
 from sp_gym._jit import HAVE_NUMBA, njit_inline, njit_lanes, stack_buffer
-from sp_gym.integrate import (
+from sp_gym._layout import (
+    C_EXP,
+    C_EXP_B,
+    C_HALF,
+    C_HALF_B,
+    C_HALF_N,
+    C_HALF_N_B,
+    C_N1,
+    C_N1_B,
+    C_N4,
+    C_N4_B,
+    C_N23,
+    C_N23_B,
     HDR_COEF,
     HDR_DIAG,
     HDR_DT,
@@ -41,6 +57,7 @@ from sp_gym.integrate import (
     HDR_OUT,
     HDR_P,
     HDR_W,
+    N_COEF,
     N_STATS,
     OUT_ARGMIN,
     OUT_FINITE,
@@ -50,12 +67,22 @@ from sp_gym.integrate import (
     OUT_U,
     OUT_V,
 )
+from sp_gym.integrate import (
+    FLOAT32_MAX,
+    etd_combine,
+    etd_stage,
+    fast_offset_energy,
+    rk4_increment,
+)
 from sp_gym.systems import arm as _arm
 from sp_gym.systems.arm import (
     accel_scalars,
     barrier_value_trig,
     end_effector_trig,
+    input_gain,
     joint_limit_values,
+    motor_torque,
+    motor_voltage_balance,
     obstacle_distance,
     z_eq,
 )
@@ -65,8 +92,6 @@ LANES = 64
 #: Obstacles the fast path handles (the paper's arm has five); an arm with more takes the
 #: generic stepper (``lane_params_ok`` is False for it).
 MAX_OBSTACLES = 5
-#: States beyond float32's range count as non-finite (as in the generic stepper).
-FLOAT32_MAX = 3.4028234663852886e38
 
 _KI, _B, _R, _KW, _NOBS = _arm._KI, _arm._B, _arm._R, _arm._KW, _arm._NOBS
 _C0, _RADIUS = _arm._C0, _arm._RADIUS
@@ -127,13 +152,12 @@ def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best
     """
     s1, c1, s2, c2, s12, c12 = _angles_lanes(x1, x2)
     b, ki, r, kw = p[_B], p[_KI], p[_R], p[_KW]
-    dw1, dw2, m11, m12, m22, det = accel_scalars(x3, x4, ki * z1 - b * x3, ki * z2 - b * x4,
-                                                 s1, s2, c2, s12, p)
-    if first:  # B = df/dI, frozen over the sub-step (as _input_block)
-        kk = ki / det
-        b20, b21, b30, b31 = kk * m22, -kk * m12, -kk * m12, kk * m11
-    g1 = u1 - r * z1 - kw * x3
-    g2 = u2 - r * z2 - kw * x4
+    dw1, dw2, m11, m12, m22, det = accel_scalars(x3, x4, motor_torque(ki, b, z1, x3),
+                                                 motor_torque(ki, b, z2, x4), s1, s2, c2, s12, p)
+    if first:  # B = df/dI, frozen over the sub-step (as slow_constraints_jac)
+        b20, b21, b30, b31 = input_gain(ki / det, m11, m12, m22)
+    g1 = motor_voltage_balance(u1, z1, x3, r, kw)
+    g2 = motor_voltage_balance(u2, z2, x4, r, kw)
     best, arg = _fold_constraints(x1, x2, s1, c1, s12, c12, p, ob, r2, act, best, arg)
     ok = in_reduce_range(x1) & in_reduce_range(x2)
     return (x3, x4, dw1 - (b20 * z1 + b21 * z2), dw2 - (b30 * z1 + b31 * z2),
@@ -145,13 +169,12 @@ def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best
 def _stage_state(b1, b2, b3, b4, c1, c2, k1, k2, k3, k4, dz1, dz2, hh, cz, cw, cdz, cdw,
                  b20, b21, b30, b31):
     """A stage state of ETDRK4 from the base ``(b, c)`` (the sub-step's start, or the second
-    stage's state for the fourth) and the increments ``(k, dz)``, as ``substep_inline``: the
-    fast part through the table's ``e^{v/2}`` and ``h/2 phi_1(v/2)`` rows (``cz``, ``cdz``),
-    its coupling into the slow part through ``B`` and the rows ``cw``, ``cdw``."""
-    z1 = cz[0] * c1 + cdz[0] * dz1
-    z2 = cz[1] * c2 + cdz[1] * dz2
-    wz1 = cw[0] * c1 + cdw[0] * dz1
-    wz2 = cw[1] * c2 + cdw[1] * dz2
+    stage's state for the fourth) and the increments ``(k, dz)``, as ``substep_inline``
+    (:func:`sp_gym.integrate.etd_stage` per fast component, with the table's rows ``C_HALF``,
+    ``C_HALF_B``, ``C_HALF_N``, ``C_HALF_N_B`` in ``cz``, ``cw``, ``cdz``, ``cdw``), its
+    coupling into the slow part through ``B``."""
+    z1, wz1 = etd_stage(cz[0], cw[0], cdz[0], cdw[0], c1, dz1)
+    z2, wz2 = etd_stage(cz[1], cw[1], cdz[1], cdw[1], c2, dz2)
     x3 = (b3 + hh * k3) + (b20 * wz1 + b21 * wz2)
     x4 = (b4 + hh * k4) + (b30 * wz1 + b31 * wz2)
     return b1 + hh * k1, b2 + hh * k2, x3, x4, z1, z2
@@ -168,10 +191,10 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
     """
     n = Y.shape[0]
     # the block's struct-of-arrays buffers: state, input, the ETD table (row 2 r + i for the
-    # table's row r and component i), per-lane scalars, the running margin
+    # table's row r, a C_* of sp_gym._layout, and component i), per-lane scalars, the margin
     ly = carray(stack_buffer(384), (N_Y, LANES))
     la = carray(stack_buffer(128), (N_U, LANES))
-    lc = carray(stack_buffer(1536), (24, LANES))
+    lc = carray(stack_buffer(1536), (N_Z * N_COEF, LANES))
     lie = carray(stack_buffer(64), (LANES,))
     lh = carray(stack_buffer(64), (LANES,))
     lns = carray(stack_buffer(64), (LANES,))
@@ -218,9 +241,9 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                 la[0, e] = A[g, 0]
                 la[1, e] = A[g, 1]
                 o_c, w = int(ctx[HDR_COEF]), int(ctx[HDR_W])
-                for r in range(12):
-                    lc[2 * r, e] = ctx[o_c + r * w]
-                    lc[2 * r + 1, e] = ctx[o_c + r * w + 1]
+                for r in range(N_COEF):
+                    lc[N_Z * r, e] = ctx[o_c + r * w]
+                    lc[N_Z * r + 1, e] = ctx[o_c + r * w + 1]
                 lie[e] = 1.0 / ctx[HDR_EPS]
                 ns = int(ctx[HDR_N_SUB])
                 lns[e] = ns
@@ -231,7 +254,7 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                     ly[k, e] = 0.0
                 la[0, e] = 0.0
                 la[1, e] = 0.0
-                for r in range(24):
+                for r in range(N_Z * N_COEF):
                     lc[r, e] = 0.0
                 lie[e] = 0.0
                 lns[e] = 0.0
@@ -245,8 +268,10 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                 ie = lie[e]
                 u1, u2 = la[0, e], la[1, e]
                 q1, q2, w1, w2, i1, i2 = ly[0, e], ly[1, e], ly[2, e], ly[3, e], ly[4, e], ly[5, e]
-                cz, cw = (lc[4, e], lc[5, e]), (lc[6, e], lc[7, e])
-                cdz, cdw = (lc[8, e], lc[9, e]), (lc[10, e], lc[11, e])
+                cz = (lc[N_Z * C_HALF, e], lc[N_Z * C_HALF + 1, e])
+                cw = (lc[N_Z * C_HALF_B, e], lc[N_Z * C_HALF_B + 1, e])
+                cdz = (lc[N_Z * C_HALF_N, e], lc[N_Z * C_HALF_N + 1, e])
+                cdw = (lc[N_Z * C_HALF_N_B, e], lc[N_Z * C_HALF_N_B + 1, e])
                 mb, ma = best[e], arg[e]
                 (k11, k12, k13, k14, n11, n12, b20, b21, b30, b31, mb, ma, ok1) = _stage(
                     q1, q2, w1, w2, i1, i2, u1, u2, p, d1, d2, ie, ob, r2, act, mb, ma, True,
@@ -270,20 +295,20 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                 (k41, k42, k43, k44, n41, n42, _, _, _, _, mb, ma, ok4) = _stage(
                     d1_, d2_, d3_, d4_, d5_, d6_, u1, u2, p, d1, d2, ie, ob, r2, act, mb, ma,
                     False, b20, b21, b30, b31)
-                # combine
-                wz1 = (lc[2, e] * i1 + lc[14, e] * n11 + lc[18, e] * (n21 + n31)
-                       + lc[22, e] * n41)
-                wz2 = (lc[3, e] * i2 + lc[15, e] * n12 + lc[19, e] * (n22 + n32)
-                       + lc[23, e] * n42)
-                z1n = (lc[0, e] * i1 + lc[12, e] * n11 + lc[16, e] * (n21 + n31)
-                       + lc[20, e] * n41)
-                z2n = (lc[1, e] * i2 + lc[13, e] * n12 + lc[17, e] * (n22 + n32)
-                       + lc[21, e] * n42)
+                # combine (as substep_inline; B couples nothing into the angles' rows)
+                z1n, wz1 = etd_combine(
+                    lc[N_Z * C_EXP, e], lc[N_Z * C_EXP_B, e], lc[N_Z * C_N1, e],
+                    lc[N_Z * C_N1_B, e], lc[N_Z * C_N23, e], lc[N_Z * C_N23_B, e],
+                    lc[N_Z * C_N4, e], lc[N_Z * C_N4_B, e], i1, n11, n21, n31, n41)
+                z2n, wz2 = etd_combine(
+                    lc[N_Z * C_EXP + 1, e], lc[N_Z * C_EXP_B + 1, e], lc[N_Z * C_N1 + 1, e],
+                    lc[N_Z * C_N1_B + 1, e], lc[N_Z * C_N23 + 1, e], lc[N_Z * C_N23_B + 1, e],
+                    lc[N_Z * C_N4 + 1, e], lc[N_Z * C_N4_B + 1, e], i2, n12, n22, n32, n42)
                 h6 = lh[e] / 6.0
-                y1 = q1 + h6 * (k11 + 2.0 * (k21 + k31) + k41)
-                y2 = q2 + h6 * (k12 + 2.0 * (k22 + k32) + k42)
-                y3 = w1 + ((b20 * wz1 + b21 * wz2) + h6 * (k13 + 2.0 * (k23 + k33) + k43))
-                y4 = w2 + ((b30 * wz1 + b31 * wz2) + h6 * (k14 + 2.0 * (k24 + k34) + k44))
+                y1 = q1 + rk4_increment(h6, k11, k21, k31, k41)
+                y2 = q2 + rk4_increment(h6, k12, k22, k32, k42)
+                y3 = w1 + ((b20 * wz1 + b21 * wz2) + rk4_increment(h6, k13, k23, k33, k43))
+                y4 = w2 + ((b30 * wz1 + b31 * wz2) + rk4_increment(h6, k14, k24, k34, k44))
                 fine = (ok1 & ok2 & ok3 & ok4
                         & (abs(y1) < FLOAT32_MAX) & (abs(y2) < FLOAT32_MAX)
                         & (abs(y3) < FLOAT32_MAX) & (abs(y4) < FLOAT32_MAX)
@@ -327,13 +352,8 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
                                     tr[3, e], gv)
             zt = zv[:N_Z]
             z_eq(x, u, p, zt)
-            for i in range(N_Z):
-                zt[i] = z[i] - zt[i]
             o_l, w = int(ctx[HDR_LYAP]), int(ctx[HDR_W])
-            uq = 0.0
-            for i in range(N_Z):
-                for k2 in range(N_Z):
-                    uq += zt[i] * ctx[o_l + i * w + k2] * zt[k2]
+            uq = fast_offset_energy(z, zt, ctx[o_l:o_l + N_Z * w].reshape((N_Z, w)), N_Z)
             o = int(ctx[HDR_OUT])
             ctx[o + OUT_MARGIN] = m
             ctx[o + OUT_ARGMIN] = j

@@ -4,15 +4,96 @@ Not imported directly. Each (system, feedback law) pair gets its own instance in
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
 values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
 ``jac_z``, ``switch``, ``fast_mode``, ``barrier``, the feedback kernel ``fb``, the dimensions
-``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline``, ``unliteral`` and, from
-:mod:`sp_gym.integrate`, ``etd_coefficients``, ``N_COEF``, ``N_STATS``, the ``OUT_*``
-offsets and the context's header slots ``HDR_*``, ``ADAPT_H_LAST``. A cacheable instance is a
-generated module file, so numba's on-disk cache works for it (closures are never cached).
+``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and ``unliteral``. The
+body imports the context's layout (header slots ``HDR_*``, output slots ``OUT_*``, the ETD
+table's rows ``C_*`` and the scratch rows ``W_*``) from :mod:`sp_gym._layout` and the ETDRK4
+helpers from :mod:`sp_gym.integrate` (the lane stepper calls the same ones). A cacheable instance
+is a generated module file, so numba's on-disk cache works for it (closures are never cached).
 """
 # ruff: noqa: F821
 # --- template body ---
-# States beyond float32's range cannot be observed: they count as non-finite (NaN fails too).
-FLOAT32_MAX = 3.4028234663852886e38
+from sp_gym._layout import (
+    A_ATOL,
+    A_H_LAST,
+    A_RTOL,
+    ADAPT_H_LAST,
+    C_EXP,
+    C_EXP_B,
+    C_HALF,
+    C_HALF_B,
+    C_HALF_N,
+    C_HALF_N_B,
+    C_N1,
+    C_N1_B,
+    C_N4,
+    C_N4_B,
+    C_N23,
+    C_N23_B,
+    HDR_BMAT,
+    HDR_COEF,
+    HDR_CVAL,
+    HDR_DIAG,
+    HDR_DT,
+    HDR_EPS,
+    HDR_FP,
+    HDR_LYAP,
+    HDR_N_C,
+    HDR_N_FP,
+    HDR_N_P,
+    HDR_N_SUB,
+    HDR_OUT,
+    HDR_P,
+    HDR_RTOL,
+    HDR_W,
+    HDR_WORK,
+    N_COEF,
+    N_STATS,
+    OUT_ARGMIN,
+    OUT_FINITE,
+    OUT_H,
+    OUT_MARGIN,
+    OUT_STATS,
+    OUT_U,
+    OUT_V,
+    W_COEF,
+    W_F1,
+    W_FM,
+    W_FS,
+    W_G1,
+    W_GRAD,
+    W_KX1,
+    W_KX2,
+    W_KX3,
+    W_KX4,
+    W_KZ1,
+    W_KZ2,
+    W_KZ3,
+    W_KZ4,
+    W_U1,
+    W_UM,
+    W_WZ,
+    W_X0,
+    W_XA,
+    W_XM,
+    W_XS,
+    W_Z0,
+    W_ZA,
+    W_ZEQ,
+    W_ZKINK,
+    W_ZM,
+    W_ZS,
+    W_ZT,
+)
+from sp_gym.integrate import (
+    FLOAT32_MAX,
+    etd_coefficients,
+    etd_combine,
+    etd_stage,
+    fast_offset_energy,
+    rk4_increment,
+)
+
+
 @jit_inline
 def fold_margin(cval, best, arg):
     """The running minimum ``(best, arg)`` of the constraint values seen, updated by ``cval``."""
@@ -38,16 +119,16 @@ def substep_inline(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bma
     seven words on the stack, and the five calls per step cost about 9% of the arm's step.
 
     With ``have_k1`` the first stage reuses the feedback and full derivatives cached at
-    ``(x, z)`` in work rows 18-20 (first same as last).
+    ``(x, z)`` in the work rows ``W_F1``, ``W_G1``, ``W_U1`` (first same as last).
     """
     stiff = eps > 0.0
     inv_eps = 1.0 / eps if stiff else 0.0
-    f1c, g1c, u1c = work[18, :n_x], work[19, :n_z], work[20, :n_u]
-    kx1, kx2, kx3, kx4 = work[0, :n_x], work[1, :n_x], work[2, :n_x], work[3, :n_x]
-    kz1, kz2, kz3, kz4 = work[4, :n_z], work[5, :n_z], work[6, :n_z], work[7, :n_z]
-    xs, zs = work[8, :n_x], work[9, :n_z]
-    xa, za = work[10, :n_x], work[11, :n_z]
-    wz = work[12, :n_z]
+    f1c, g1c, u1c = work[W_F1, :n_x], work[W_G1, :n_z], work[W_U1, :n_u]
+    kx1, kx2, kx3, kx4 = work[W_KX1, :n_x], work[W_KX2, :n_x], work[W_KX3, :n_x], work[W_KX4, :n_x]
+    kz1, kz2, kz3, kz4 = work[W_KZ1, :n_z], work[W_KZ2, :n_z], work[W_KZ3, :n_z], work[W_KZ4, :n_z]
+    xs, zs = work[W_XS, :n_x], work[W_ZS, :n_z]
+    xa, za = work[W_XA, :n_x], work[W_ZA, :n_z]
+    wz = work[W_WZ, :n_z]
     if stiff and have_k1:
         jac_z(x, p, bmat)  # B frozen over the sub-step (else: with the first stage)
     for s in range(4):
@@ -69,16 +150,16 @@ def substep_inline(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bma
                 xs[i] = x[i] + 0.5 * h * kxp[i]
             if stiff:
                 for i in range(n_z):
-                    zs[i] = coef[2, i] * z[i] + coef[4, i] * kzp[i]
-                    wz[i] = coef[3, i] * z[i] + coef[5, i] * kzp[i]
+                    zs[i], wz[i] = etd_stage(coef[C_HALF, i], coef[C_HALF_B, i],
+                                             coef[C_HALF_N, i], coef[C_HALF_N_B, i], z[i], kzp[i])
         else:
             for i in range(n_x):
                 xs[i] = xa[i] + 0.5 * h * (2.0 * kx3[i] - kx1[i])
             if stiff:
                 for i in range(n_z):
-                    d = 2.0 * kz3[i] - kz1[i]
-                    zs[i] = coef[2, i] * za[i] + coef[4, i] * d
-                    wz[i] = coef[3, i] * za[i] + coef[5, i] * d
+                    zs[i], wz[i] = etd_stage(coef[C_HALF, i], coef[C_HALF_B, i],
+                                             coef[C_HALF_N, i], coef[C_HALF_N_B, i], za[i],
+                                             2.0 * kz3[i] - kz1[i])
         if stiff and s > 0:
             for i in range(n_x):
                 acc = 0.0
@@ -123,16 +204,17 @@ def substep_inline(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bma
     # -- combine ---------------------------------------------------------------------------
     if stiff:
         for i in range(n_z):
-            wz[i] = (coef[1, i] * z[i] + coef[7, i] * kz1[i]
-                     + coef[9, i] * (kz2[i] + kz3[i]) + coef[11, i] * kz4[i])
-            z[i] = (coef[0, i] * z[i] + coef[6, i] * kz1[i]
-                    + coef[8, i] * (kz2[i] + kz3[i]) + coef[10, i] * kz4[i])
+            z[i], wz[i] = etd_combine(coef[C_EXP, i], coef[C_EXP_B, i], coef[C_N1, i],
+                                      coef[C_N1_B, i], coef[C_N23, i], coef[C_N23_B, i],
+                                      coef[C_N4, i], coef[C_N4_B, i], z[i], kz1[i], kz2[i],
+                                      kz3[i], kz4[i])
+    h6 = h / 6.0
     for i in range(n_x):
         acc = 0.0
         if stiff:
             for j in range(n_z):
                 acc += bmat[i, j] * wz[j]
-        x[i] += acc + h / 6.0 * (kx1[i] + 2.0 * (kx2[i] + kx3[i]) + kx4[i])
+        x[i] += acc + rk4_increment(h6, kx1[i], kx2[i], kx3[i], kx4[i])
     return best, arg
 
 
@@ -147,11 +229,12 @@ def substep(x, z, a, eps, h, coef, diag, p, fp, stats, u, cval, work, bmat, best
 
 @jit
 def cache_k1(x, z, a, eps, p, fp, stats, u, cval, work):
-    """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (rows 18-20).
+    """Feedback and full derivatives at ``(x, z)`` into the first-stage cache (``W_F1``,
+    ``W_G1``, ``W_U1``).
 
     Also leaves the constraint values at ``x`` in ``cval`` (folded in if the sub-step is accepted).
     """
-    f1c, g1c, u1c, zs = work[18, :n_x], work[19, :n_z], work[20, :n_u], work[17, :n_z]
+    f1c, g1c, u1c, zs = work[W_F1, :n_x], work[W_G1, :n_z], work[W_U1, :n_u], work[W_ZEQ, :n_z]
     fb(x, z, a, p, fp, u, stats)
     for i in range(n_u):
         u1c[i] = u[i]
@@ -167,7 +250,7 @@ def cache_k1(x, z, a, eps, p, fp, stats, u, cval, work):
 def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat, adapt):
     """Advance ``(x, z)`` in place over ``dt``; return ``(min_margin, argmin, finite)``.
 
-    ``work`` is a ``(22 + N_COEF, W)`` scratch array with ``W >= max(n_x, n_z, n_u)``,
+    ``work`` is the ``(N_WORK, W)`` scratch (rows ``W_*``) with ``W >= max(n_x, n_z, n_u)``,
     ``bmat`` an ``(n_x, n_z)`` scratch; ``u`` ``(n_u,)`` receives the feedback at the final
     state; ``cval`` ``(n_c,)`` is scratch. ``coef`` is the table of :func:`etd_coefficients`
     for the sub-step ``dt / n_sub``.
@@ -190,19 +273,19 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
     """
     h_max = dt / n_sub
     stiff = eps > 0.0
-    rtol, atol = adapt[0], adapt[1]
+    rtol, atol = adapt[A_RTOL], adapt[A_ATOL]
     adaptive = rtol > 0.0
-    x0, z0 = work[14, :n_x], work[15, :n_z]
-    f1c, g1c, kx4, kz4 = work[18, :n_x], work[19, :n_z], work[3, :n_x], work[7, :n_z]
-    coef_t = work[22:22 + N_COEF, :n_z]
+    x0, z0 = work[W_X0, :n_x], work[W_Z0, :n_z]
+    f1c, g1c, kx4, kz4 = work[W_F1, :n_x], work[W_G1, :n_z], work[W_KX4, :n_x], work[W_KZ4, :n_z]
+    coef_t = work[W_COEF:W_COEF + N_COEF, :n_z]
     h_coef = -1.0  # the sub-step that coef_t currently holds
     # the margins are folded in at every evaluated stage (the first stage of a sub-step is its
     # start), from the first-stage cache of an accepted adaptive sub-step, and at the end
     best, arg = math.inf, unliteral(-1)  # plain types: one specialisation of substep
     no, yes = unliteral(False), unliteral(True)
     h = h_max
-    if adaptive and 0.0 < adapt[2] < h_max:
-        h = adapt[2]
+    if adaptive and 0.0 < adapt[A_H_LAST] < h_max:
+        h = adapt[A_H_LAST]
     h_min = dt * 1e-7
     t = 0.0
     have_k1 = False
@@ -237,7 +320,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0, integrating the trial
             # sub-steps in the smooth mode of the start (no projection, no mode change inside),
             # so that the switching function is a smooth function of theta.
-            zm = work[16, :n_z]
+            zm = work[W_ZKINK, :n_z]
             for i in range(n_z):
                 zm[i] = z0[i]
             lo, hi, f_lo, f_hi = 0.0, 1.0, d0, d1
@@ -296,9 +379,10 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     e = h / 6.0 * abs(r5 - kx4[i]) / sc
                     err = max(err, e)
                 # scratch of the midpoint defect below (the stage rows are free by now)
-                kx1, kz1 = work[0, :n_x], work[4, :n_z]
-                xm, zm, fm, um = work[8, :n_x], work[9, :n_z], work[10, :n_x], work[11, :n_u]
-                fs = work[13, :n_x]
+                kx1, kz1 = work[W_KX1, :n_x], work[W_KZ1, :n_z]
+                xm, zm = work[W_XM, :n_x], work[W_ZM, :n_z]
+                fm, um = work[W_FM, :n_x], work[W_UM, :n_u]
+                fs = work[W_FS, :n_x]
                 if stiff:
                     # fast components: the remainder's change weighted by its ETDRK4 weight
                     # (h/6 where non-stiff; about eps/|D| where stiff, i.e. the change of the
@@ -306,11 +390,12 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     for i in range(n_z):
                         r5 = (g1c[i] - diag[i] * z[i]) / eps
                         sc = atol + rtol * max(abs(z[i]), abs(z0[i]))
-                        e = abs(c[10, i]) * abs(r5 - kz4[i]) / sc
+                        e = abs(c[C_N4, i]) * abs(r5 - kz4[i]) / sc
                         err = max(err, e)
                         # the fast state at h/2 for the defect: the exact linear response to
                         # the remainder interpolated linearly between the ends (kz1, r5)
-                        zm[i] = c[2, i] * z0[i] + c[4, i] * kz1[i] + c[5, i] * (r5 - kz1[i]) / h
+                        zm[i] = (c[C_HALF, i] * z0[i] + c[C_HALF_N, i] * kz1[i]
+                                 + c[C_HALF_N_B, i] * (r5 - kz1[i]) / h)
                 # Midpoint defect of the cubic Hermite interpolant of x through both ends (one
                 # more evaluation): the estimate above compares two evaluations at the end of
                 # the sub-step and misses a sharp change of the feedback inside it (a filter
@@ -361,9 +446,9 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         if not finite:
             return best, arg, False
     if adaptive:
-        adapt[2] = h
+        adapt[A_H_LAST] = h
     if have_k1:
-        u1c = work[20, :n_u]
+        u1c = work[W_U1, :n_u]
         for i in range(n_u):
             u[i] = u1c[i]
     else:
@@ -417,16 +502,10 @@ def step_ctx(y, a, ctx):
     out[OUT_MARGIN] = m
     out[OUT_ARGMIN] = j
     out[OUT_FINITE] = 1.0 if ok else 0.0
-    grad = work[0, :n_x]
-    hx = barrier(x, p, grad)
-    zt = work[1, :n_z]
+    hx = barrier(x, p, work[W_GRAD, :n_x])
+    zt = work[W_ZT, :n_z]
     z_eq(x, u, p, zt)
-    for i in range(n_z):
-        zt[i] = z[i] - zt[i]
-    uq = 0.0
-    for i in range(n_z):
-        for k2 in range(n_z):
-            uq += zt[i] * lyap[i, k2] * zt[k2]
+    uq = fast_offset_energy(z, zt, lyap, n_z)
     out[OUT_H] = hx
     out[OUT_V] = hx - uq
     return ok

@@ -13,12 +13,14 @@ from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import (
     DEFAULT_ATOL,
     DEFAULT_RTOL,
+    N_STATS,
     OUT_ARGMIN,
     OUT_H,
     OUT_MARGIN,
     OUT_V,
     Feedback,
     Integrator,
+    fast_offset_energy,
 )
 from sp_gym.systems.base import SlowFastSystem
 
@@ -109,14 +111,19 @@ def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: Sequenc
 
 def initial_values(system: SlowFastSystem, feedback: Feedback, y: np.ndarray, a: np.ndarray
                    ) -> tuple[float, float, np.ndarray]:
-    """``(h(x0), V(x0, z0), u0)`` with ``u0 = feedback(x0, z0, a)``."""
+    """``(h(x0), V(x0, z0), u0)`` with ``u0 = feedback(x0, z0, a)``.
+
+    ``V`` as the steppers compute it at the end of a step (:func:`fast_offset_energy`).
+    """
     x, z = y[: system.n_x], y[system.n_x:]
     u = np.empty(system.n_u)
-    stats = np.zeros(8)
+    stats = np.zeros(N_STATS)
     feedback.kernel(x, z, a, system.p, feedback.params.copy(), u, stats)
     h, _ = system.barrier(x)
-    zt = z - system.z_eq(x, u)
-    return float(h), float(h - zt @ system.lyapunov_P @ zt), u
+    zt = np.array(system.z_eq(x, u), dtype=np.float64)
+    lyap = np.ascontiguousarray(system.lyapunov_P, dtype=np.float64)
+    uq = fast_offset_energy(np.ascontiguousarray(z, dtype=np.float64), zt, lyap, system.n_z)
+    return float(h), float(h - uq), u
 
 
 @dataclass(frozen=True)

@@ -31,13 +31,74 @@ from typing import Any
 
 import numpy as np
 
-from sp_gym._jit import njit
+from sp_gym._jit import njit, njit_inline
+from sp_gym._layout import (
+    ADAPT_H_LAST,
+    C_EXP,
+    C_EXP_B,
+    C_HALF,
+    C_HALF_B,
+    C_HALF_N,
+    C_HALF_N_B,
+    C_N1,
+    C_N1_B,
+    C_N4,
+    C_N4_B,
+    C_N23,
+    C_N23_B,
+    HDR_ATOL,
+    HDR_BMAT,
+    HDR_COEF,
+    HDR_CVAL,
+    HDR_DIAG,
+    HDR_DT,
+    HDR_EPS,
+    HDR_FP,
+    HDR_LYAP,
+    HDR_N_C,
+    HDR_N_FP,
+    HDR_N_P,
+    HDR_N_SUB,
+    HDR_OUT,
+    HDR_P,
+    HDR_RTOL,
+    HDR_W,
+    HDR_WORK,
+    N_COEF,
+    N_HEADER,
+    N_STATS,
+    N_WORK,
+    OUT_ARGMIN,
+    OUT_FINITE,
+    OUT_H,
+    OUT_MARGIN,
+    OUT_STATS,
+    OUT_U,
+    OUT_V,
+    STAT_EVALS,
+    STAT_FALLBACK,
+    STAT_INFEASIBLE,
+    STAT_INTERVENED,
+    STAT_MAX_CORRECTION,
+    n_out,
+)
 from sp_gym.systems.base import SlowFastSystem
 
-#: Layout of the feedback statistics array that filters accumulate into during a step.
-STAT_EVALS, STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK, STAT_MAX_CORRECTION = 0, 1, 2, 3, 4
-N_STATS = 5
+__all__ = [
+    "DEFAULT_ATOL", "DEFAULT_RTOL", "FLOAT32_MAX", "HOLD", "Feedback", "Integrator", "Layout", "etd_coefficients",
+    "etd_combine", "etd_stage", "fast_offset_energy", "get_stepper", "n_substeps", "phi1234",
+    "python_feedback", "rk4_increment",
+    # the context's layout, re-exported from sp_gym._layout (the envs and wrappers read the
+    # output block and the statistics by name)
+    "ADAPT_H_LAST", "HDR_ATOL", "HDR_EPS", "HDR_P", "HDR_RTOL", "N_COEF", "N_STATS",
+    "OUT_ARGMIN", "OUT_FINITE", "OUT_H", "OUT_MARGIN", "OUT_STATS", "OUT_U", "OUT_V",
+    "STAT_EVALS", "STAT_FALLBACK", "STAT_INFEASIBLE", "STAT_INTERVENED", "STAT_MAX_CORRECTION",
+]
 
+
+#: States beyond float32's range cannot be observed: both steppers count them as non-finite
+#: (NaN fails the test ``abs(v) < FLOAT32_MAX`` too).
+FLOAT32_MAX = 3.4028234663852886e38
 
 #: Reciprocal factorials 1/n! for the series of :func:`phi1234`.
 _INV_FACT = tuple(1.0 / math.factorial(n) for n in range(32))
@@ -73,13 +134,10 @@ def phi1234(v):
     return p1, p2, p3, p4
 
 
-#: Rows of the coefficient table (see :func:`etd_coefficients`).
-N_COEF = 12
-
-
 @njit
 def etd_coefficients(diag, eps, h, out):
-    """Block-triangular ETDRK4 coefficients for sub-step ``h`` into ``out`` ``(12, n_z)``.
+    """Block-triangular ETDRK4 coefficients for sub-step ``h`` into ``out`` ``(N_COEF, n_z)``
+    (rows ``C_*`` of :mod:`sp_gym._layout`).
 
     With :math:`c_i = D_i/\\epsilon`, :math:`v = c_i h`, the six operators of Cox & Matthews'
     scheme act on the fast components through the scalars (even rows)
@@ -98,18 +156,67 @@ def etd_coefficients(diag, eps, h, out):
         v = c * h
         p1, p2, p3, p4 = phi1234(v)
         q1, q2, _, _ = phi1234(0.5 * v)
-        out[0, i] = math.exp(v)
-        out[1, i] = h * p1
-        out[2, i] = math.exp(0.5 * v)
-        out[3, i] = hh * q1
-        out[4, i] = hh * q1
-        out[5, i] = hh * hh * q2
-        out[6, i] = h * (p1 - 3.0 * p2 + 4.0 * p3)
-        out[7, i] = h * h * (p2 - 3.0 * p3 + 4.0 * p4)
-        out[8, i] = 2.0 * h * (p2 - 2.0 * p3)
-        out[9, i] = 2.0 * h * h * (p3 - 2.0 * p4)
-        out[10, i] = h * (4.0 * p3 - p2)
-        out[11, i] = h * h * (4.0 * p4 - p3)
+        out[C_EXP, i] = math.exp(v)
+        out[C_EXP_B, i] = h * p1
+        out[C_HALF, i] = math.exp(0.5 * v)
+        out[C_HALF_B, i] = hh * q1
+        out[C_HALF_N, i] = hh * q1
+        out[C_HALF_N_B, i] = hh * hh * q2
+        out[C_N1, i] = h * (p1 - 3.0 * p2 + 4.0 * p3)
+        out[C_N1_B, i] = h * h * (p2 - 3.0 * p3 + 4.0 * p4)
+        out[C_N23, i] = 2.0 * h * (p2 - 2.0 * p3)
+        out[C_N23_B, i] = 2.0 * h * h * (p3 - 2.0 * p4)
+        out[C_N4, i] = h * (4.0 * p3 - p2)
+        out[C_N4_B, i] = h * h * (4.0 * p4 - p3)
+
+
+@njit_inline
+def etd_stage(c_half, c_half_b, c_half_n, c_half_n_b, z_base, dz):
+    """One fast component of an ETDRK4 stage state from its base ``z_base`` (the sub-step's
+    start, or the second stage's state for the fourth) and the remainder increment ``dz``:
+    ``(z_stage, w)``, ``w`` the part coupled into the slow state through ``B`` (the table's rows
+    ``C_HALF``, ``C_HALF_B``, ``C_HALF_N``, ``C_HALF_N_B`` of this component).
+
+    The one copy of the stage formula: the stepper template and the lane stepper call it.
+    """
+    return c_half * z_base + c_half_n * dz, c_half_b * z_base + c_half_n_b * dz
+
+
+@njit_inline
+def etd_combine(c_exp, c_exp_b, c_n1, c_n1_b, c_n23, c_n23_b, c_n4, c_n4_b, z, n1, n2, n3, n4):
+    """One fast component of ETDRK4's combine step from the stage remainders ``n1..n4``:
+    ``(z_new, w)``, ``w`` the part coupled into the slow state through ``B`` (the table's rows
+    ``C_EXP``, ``C_EXP_B``, ``C_N1`` ... ``C_N4_B`` of this component).
+
+    The one copy of the combine formula: the stepper template and the lane stepper call it.
+    """
+    w = c_exp_b * z + c_n1_b * n1 + c_n23_b * (n2 + n3) + c_n4_b * n4
+    return c_exp * z + c_n1 * n1 + c_n23 * (n2 + n3) + c_n4 * n4, w
+
+
+@njit_inline
+def rk4_increment(h6, k1, k2, k3, k4):
+    """The classical RK4 increment :math:`\tfrac h6 (k_1 + 2(k_2 + k_3) + k_4)` with
+    ``h6 = h / 6`` (ETDRK4's combine on the slow components, before the coupling through ``B``)."""
+    return h6 * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+@njit_inline
+def fast_offset_energy(z, zt, lyap, n):
+    r""":math:`U = \tilde z^\top P \tilde z` of the offset :math:`\tilde z = z - z^{eq}` from the
+    boundary layer's equilibrium: on entry ``zt`` ``(n,)`` holds :math:`z^{eq}`, on return
+    :math:`\tilde z`; ``lyap`` is :math:`P` (its leading ``(n, n)``).
+
+    The end-of-step tail :math:`V = h(x) - U` of both steppers (and of the initial sample,
+    :func:`sp_gym.evaluation.initial_values`) is this one function.
+    """
+    for i in range(n):
+        zt[i] = z[i] - zt[i]
+    uq = 0.0
+    for i in range(n):
+        for k in range(n):
+            uq += zt[i] * lyap[i, k] * zt[k]
+    return uq
 
 
 #: Sub-steps per unit of ``h * explicit_rate / eps``.
@@ -216,30 +323,17 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
         "barrier": k.barrier, "fb": fb_kernel,
     }
     constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u}
-    shared = {name: f"sp_gym.integrate:{name}" for name in (
-        "etd_coefficients", "N_COEF", "N_STATS", "OUT_MARGIN", "OUT_ARGMIN", "OUT_FINITE",
-        "OUT_H", "OUT_V", "OUT_STATS", "OUT_U", "HDR_EPS", "HDR_DT", "HDR_N_SUB", "HDR_COEF",
-        "HDR_DIAG", "HDR_P", "HDR_N_P", "HDR_FP", "HDR_N_FP", "HDR_OUT", "HDR_WORK", "HDR_BMAT",
-        "HDR_CVAL", "HDR_LYAP", "HDR_N_C", "HDR_W", "HDR_RTOL", "ADAPT_H_LAST")}
-    mod = _codegen.instantiate("sp_gym._stepper_template", bindings, constants, shared)
+    # the layout (sp_gym._layout) and the ETD helpers are imported by the template's body
+    mod = _codegen.instantiate("sp_gym._stepper_template", bindings, constants, {})
     return mod.step_ctx, (mod.step_batch if _codegen.is_compiled_module(mod) else None)
-
-
-# Output block of the context: positions.
-OUT_MARGIN, OUT_ARGMIN, OUT_FINITE, OUT_H, OUT_V, OUT_STATS = 0, 1, 2, 3, 4, 5
-OUT_U = OUT_STATS + N_STATS
-#: Header slots of a context (see :class:`Layout`): the step's scalars, the offsets (``HDR_*``
-#: of a block) and sizes (``HDR_N_*``) of its blocks, the adaptive tolerances and, in
-#: ``ADAPT_H_LAST``, the adaptive sub-step carried between steps. Read by name in
-#: ``step_ctx`` and ``step_batch`` (the stepper template) and here.
-(HDR_EPS, HDR_DT, HDR_N_SUB, HDR_COEF, HDR_DIAG, HDR_P, HDR_N_P, HDR_FP, HDR_N_FP, HDR_OUT,
- HDR_WORK, HDR_BMAT, HDR_CVAL, HDR_LYAP, HDR_N_C, HDR_W, HDR_RTOL, HDR_ATOL,
- ADAPT_H_LAST) = range(19)
-_HEADER = 20
 
 
 class Layout:
     """Offsets of one packed integrator context (a float64 vector; see ``step_ctx``).
+
+    The blocks, their order and the header's slots are those of :mod:`sp_gym._layout` (which
+    also says why the header's offsets and sizes are integers in float slots); this class
+    computes the offsets for one system and feedback law and writes a fresh context.
 
     Packing everything the compiled stepper needs into one array keeps the Python -> compiled
     call at three arguments (numba's dispatch cost grows with the argument count), and gives the
@@ -251,45 +345,57 @@ class Layout:
     call instead of four (each reshape is a C call; about 1.5% of an arm step).
     """
 
+    #: The row blocks of the matrix block, in order (the stepper relies on it).
+    MATRIX_BLOCKS = ("work", "coef", "bmat", "lyap")
+
     def __init__(self, system: SlowFastSystem, n_feedback_params: int) -> None:
         n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
         self.w = w = max(n_x, n_z, n_u)
+        self.rows = {"work": N_WORK, "coef": N_COEF, "bmat": n_x, "lyap": n_z}
         sizes = [
             ("diag", n_z), ("p", system.p.shape[0]), ("fp", n_feedback_params),
-            ("out", OUT_U + n_u), ("cval", system.n_constraints),
-            # the row blocks, in this order (see step_ctx)
-            ("work", (22 + N_COEF) * w), ("coef", N_COEF * w), ("bmat", n_x * w), ("lyap", n_z * w),
+            ("out", n_out(n_u)), ("cval", system.n_constraints),
+            *((name, self.rows[name] * w) for name in self.MATRIX_BLOCKS),
         ]
-        off = _HEADER
+        off = N_HEADER
         self.offsets: dict[str, int] = {}
+        self.sizes: dict[str, int] = dict(sizes)
         for name, size in sizes:
             self.offsets[name] = off
             off += size
         self.n_p = system.p.shape[0]
         self.n_fp = n_feedback_params
+        self.n_c = system.n_constraints
         self.size = off
+
+    def header(self, eps: float, dt: float, n_sub: int, rtol: float, atol: float
+               ) -> dict[int, float]:
+        """The header's slots -> values (the one place they are written)."""
+        o = self.offsets
+        return {HDR_EPS: eps, HDR_DT: dt, HDR_N_SUB: n_sub, HDR_RTOL: rtol, HDR_ATOL: atol,
+                ADAPT_H_LAST: 0.0, HDR_COEF: o["coef"], HDR_DIAG: o["diag"], HDR_P: o["p"],
+                HDR_N_P: self.n_p, HDR_FP: o["fp"], HDR_N_FP: self.n_fp, HDR_OUT: o["out"],
+                HDR_WORK: o["work"], HDR_BMAT: o["bmat"], HDR_CVAL: o["cval"],
+                HDR_LYAP: o["lyap"], HDR_N_C: self.n_c, HDR_W: self.w}
+
+    def block(self, ctx: np.ndarray, name: str) -> np.ndarray:
+        """The view of block ``name`` of ``ctx`` (a matrix block as ``(rows, w)``)."""
+        o = self.offsets[name]
+        view = ctx[o:o + self.sizes[name]]
+        return view.reshape(self.rows[name], self.w) if name in self.rows else view
 
     def new(self, system: SlowFastSystem, eps: float, dt: float, n_sub: int,
             feedback_params: np.ndarray, rtol: float = 0.0, atol: float = 0.0) -> np.ndarray:
         ctx = np.zeros(self.size)
-        o = self.offsets
-        ctx[HDR_EPS], ctx[HDR_DT], ctx[HDR_N_SUB] = eps, dt, n_sub
-        ctx[HDR_RTOL], ctx[HDR_ATOL], ctx[ADAPT_H_LAST] = rtol, atol, 0.0
-        for slot, value in ((HDR_COEF, o["coef"]), (HDR_DIAG, o["diag"]), (HDR_P, o["p"]),
-                            (HDR_N_P, self.n_p), (HDR_FP, o["fp"]), (HDR_N_FP, self.n_fp),
-                            (HDR_OUT, o["out"]), (HDR_WORK, o["work"]), (HDR_BMAT, o["bmat"]),
-                            (HDR_CVAL, o["cval"]), (HDR_LYAP, o["lyap"]),
-                            (HDR_N_C, system.n_constraints), (HDR_W, self.w)):
+        for slot, value in self.header(eps, dt, n_sub, rtol, atol).items():
             ctx[slot] = value
         diag = np.ascontiguousarray(system.fast_diag, dtype=np.float64)
-        ctx[o["diag"]:o["diag"] + system.n_z] = diag
-        ctx[o["p"]:o["p"] + self.n_p] = system.p
-        ctx[o["fp"]:o["fp"] + self.n_fp] = feedback_params
-        n_z, w = system.n_z, self.w
-        lyap = ctx[o["lyap"]:o["lyap"] + n_z * w].reshape(n_z, w)
-        lyap[:, :n_z] = np.asarray(system.lyapunov_P, float)
-        coef = ctx[o["coef"]:o["coef"] + N_COEF * w].reshape(N_COEF, w)[:, :n_z]
-        etd_coefficients(diag, eps, dt / n_sub, coef)
+        self.block(ctx, "diag")[:] = diag
+        self.block(ctx, "p")[:] = system.p
+        self.block(ctx, "fp")[:] = feedback_params
+        n_z = system.n_z
+        self.block(ctx, "lyap")[:, :n_z] = np.asarray(system.lyapunov_P, float)
+        etd_coefficients(diag, eps, dt / n_sub, self.block(ctx, "coef")[:, :n_z])
         return ctx
 
 
@@ -362,8 +468,7 @@ class Integrator:
             rtol = 0.0 if feedback is HOLD else self.rtol
             ctx = layout.new(self.system, self.eps, self.dt, self.n_sub, feedback.params,
                              rtol, self.atol)
-            o = layout.offsets["out"]
-            out = ctx[o:o + OUT_U + self.system.n_u]
+            out = layout.block(ctx, "out")
             slot = (feedback, step, layout, ctx, out, out[OUT_STATS:OUT_STATS + N_STATS],
                     out[OUT_U:])
         self._slots[id(feedback)] = slot  # most recent last
@@ -401,8 +506,7 @@ class Integrator:
         self._slots = {}
         for feedback, layout, ctx in slots:
             step, _ = get_stepper(self.system, feedback)
-            o = layout.offsets["out"]
-            out = ctx[o:o + OUT_U + self.system.n_u]
+            out = layout.block(ctx, "out")
             self._slots[id(feedback)] = (feedback, step, layout, ctx, out,
                                          out[OUT_STATS:OUT_STATS + N_STATS], out[OUT_U:])
         self.set_feedback(self.feedback)

@@ -67,7 +67,9 @@ def test_generated_module_name_follows_its_dependencies(monkeypatch, tmp_path):
     monkeypatch.setenv("SP_GYM_CACHE_DIR", str(tmp_path))
     bindings = {"slow": arm_mod.slow}
     a = _codegen.instantiate("sp_gym._stepper_template", bindings, {"n_x": 4}, {})
-    digest = _codegen.dependency_digest(("sp_gym._codegen", "sp_gym._jit", "sp_gym.systems.arm"))
+    deps = {"sp_gym._codegen", "sp_gym._jit", "sp_gym.systems.arm",
+            *_codegen.template_imports("sp_gym._stepper_template")}
+    digest = _codegen.dependency_digest(tuple(sorted(deps)))
     assert f"# dependency digest {digest}" in (tmp_path / f"{a.__name__}.py").read_text()
     # changed code in what the instance calls gives a new module (a fresh numba cache)
     monkeypatch.setattr(_codegen, "dependency_digest", lambda mods: "0123456789abcdef")

@@ -3,16 +3,32 @@
 Free names: the system's ``reduced_affine`` kernel, the ``barrier`` and ``nominal`` kernels,
 ``model_barrier`` (the system's ``reduced_affine_barrier``, both at once, used by
 ``kernel_fused``), the dimensions ``n_x``, ``n_u``, the decorators ``jit`` and ``jit_inline``,
-and from :mod:`sp_gym.safety.filters` ``apply_filter_bounded`` and the ``_FP_*`` parameter offsets.
+and from :mod:`sp_gym.safety.filters` ``apply_filter_bounded``. The parameter block's ``FP_*``
+offsets and the statistics' ``STAT_*`` slots are imported from :mod:`sp_gym._layout` below.
 """
 # ruff: noqa: F821
 # --- template body ---
+from sp_gym._layout import (
+    FP_ALPHA,
+    FP_BOUNDED,
+    FP_ETA,
+    FP_HEAD,
+    FP_METHOD,
+    FP_N_NOM,
+    FP_SIGMA,
+    STAT_EVALS,
+    STAT_MAX_CORRECTION,
+    STAT_OF_STATUS,
+    STATUS_SOLVED,
+)
+
+
 @jit_inline
 def _views(fp):
     """The nominal's parameters, the input bounds and the scratch vectors packed in ``fp``."""
-    n_nom = int(fp[_FP_NNOM])
-    nom = fp[_FP_HEAD:_FP_HEAD + n_nom]
-    o = _FP_HEAD + n_nom
+    n_nom = int(fp[FP_N_NOM])
+    nom = fp[FP_HEAD:FP_HEAD + n_nom]
+    o = FP_HEAD + n_nom
     lo = fp[o:o + n_u]
     o += n_u
     hi = fp[o:o + n_u]
@@ -34,7 +50,7 @@ def _views(fp):
 @jit_inline
 def _filter(h, f0, gmat, grad, ud, b, lo, hi, t, fp, u_out, stats):
     """The affine condition from ``h``, its gradient and the reduced model; the filter."""
-    alpha, eta, sigma, method = fp[_FP_ALPHA], fp[_FP_ETA], fp[_FP_SIGMA], int(fp[_FP_METHOD])
+    alpha, eta, sigma, method = fp[FP_ALPHA], fp[FP_ETA], fp[FP_SIGMA], int(fp[FP_METHOD])
     av = alpha * h - eta
     for i in range(n_x):
         av += grad[i] * f0[i]
@@ -43,12 +59,12 @@ def _filter(h, f0, gmat, grad, ud, b, lo, hi, t, fp, u_out, stats):
         for i in range(n_x):
             acc += gmat[i, j] * grad[i]
         b[j] = acc
-    status, corr = apply_filter_bounded(av, b, ud, method, sigma, fp[_FP_BOUNDED] != 0.0, lo, hi,
+    status, corr = apply_filter_bounded(av, b, ud, method, sigma, fp[FP_BOUNDED] != 0.0, lo, hi,
                                         t, u_out)
-    stats[0] += 1.0  # STAT_EVALS
-    if status >= 1:
-        stats[status] += 1.0  # STAT_INTERVENED, STAT_INFEASIBLE, STAT_FALLBACK
-    stats[4] = max(stats[4], corr)  # STAT_MAX_CORRECTION
+    stats[STAT_EVALS] += 1.0
+    if status != STATUS_SOLVED:
+        stats[STAT_OF_STATUS[status]] += 1.0
+    stats[STAT_MAX_CORRECTION] = max(stats[STAT_MAX_CORRECTION], corr)
 
 
 @jit

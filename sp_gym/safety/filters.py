@@ -43,15 +43,18 @@ from typing import Any
 import numpy as np
 
 from sp_gym._jit import njit, njit_inline
-from sp_gym.errors import InvalidParameterError, SolverError
-from sp_gym.integrate import (
+from sp_gym._layout import (
     STAT_EVALS,
-    STAT_FALLBACK,
-    STAT_INFEASIBLE,
-    STAT_INTERVENED,
     STAT_MAX_CORRECTION,
-    Feedback,
+    STAT_OF_STATUS,
+    STATUS_FALLBACK,
+    STATUS_INFEASIBLE,
+    STATUS_INTERVENED,
+    STATUS_SOLVED,
+    filter_scratch_size,
 )
+from sp_gym.errors import InvalidParameterError, SolverError
+from sp_gym.integrate import Feedback
 from sp_gym.systems.base import SlowFastSystem, check_finite_positive
 
 METHODS: tuple[str, ...] = ("qp", "half_sontag", "softplus")
@@ -59,12 +62,13 @@ _METHOD_CODE = {name: i for i, name in enumerate(METHODS)}
 
 
 class FilterStatus(IntEnum):
-    """Outcome of one filter evaluation."""
+    """Outcome of one filter evaluation (codes ``STATUS_*`` of :mod:`sp_gym._layout`; the
+    statistic each counts is ``STAT_OF_STATUS[status]``)."""
 
-    SOLVED = 0  #: the nominal satisfied the condition and was kept (up to smoothing)
-    INTERVENED = 1  #: the input was corrected
-    INFEASIBLE = 2  #: no input satisfies the condition; least-violating input returned
-    FALLBACK = 3  #: non-finite model/barrier or solver failure; the nominal was returned
+    SOLVED = STATUS_SOLVED  #: the nominal satisfied the condition and was kept (up to smoothing)
+    INTERVENED = STATUS_INTERVENED  #: the input was corrected
+    INFEASIBLE = STATUS_INFEASIBLE  #: no input satisfies the condition; least-violating input
+    FALLBACK = STATUS_FALLBACK  #: non-finite model/barrier or solver failure; nominal returned
 
 
 @dataclass(frozen=True)
@@ -131,22 +135,22 @@ def apply_filter(a, b, u_des, method, sigma, u_out):
     if not (math.isfinite(psi) and math.isfinite(bb)):
         for i in range(n):
             u_out[i] = u_des[i]
-        return 3, 0.0
+        return STATUS_FALLBACK, 0.0
     if bb <= 1e-300:
         for i in range(n):
             u_out[i] = u_des[i]
-        return (0 if psi >= 0.0 else 2), 0.0
+        return (STATUS_SOLVED if psi >= 0.0 else STATUS_INFEASIBLE), 0.0
     lam = filter_multiplier(psi, bb, method, sigma)
     if not math.isfinite(lam):  # |b| so small that the multiplier overflows: the nominal
         for i in range(n):
             u_out[i] = u_des[i]
-        return 3, 0.0
+        return STATUS_FALLBACK, 0.0
     for i in range(n):
         u_out[i] = u_des[i] + lam * b[i]
     corr = abs(lam) * math.sqrt(bb)
     if method == 0:
-        return (1 if lam > 0.0 else 0), corr
-    return (1 if corr > 1e-9 * (1.0 + math.sqrt(bb)) else 0), corr
+        return (STATUS_INTERVENED if lam > 0.0 else STATUS_SOLVED), corr
+    return (STATUS_INTERVENED if corr > 1e-9 * (1.0 + math.sqrt(bb)) else STATUS_SOLVED), corr
 
 
 @njit_inline
@@ -249,27 +253,27 @@ def apply_filter_bounded(a, b, u_des, method, sigma, bounded, lo, hi, t, u_out):
             inside = False
     if inside:
         return status, corr
-    if status == 3:  # fallback: the nominal, saturated to the box
+    if status == STATUS_FALLBACK:  # fallback: the nominal, saturated to the box
         for i in range(n):
             u_out[i] = _clip(u_des[i], lo[i], hi[i])
-        return 3, _distance(u_out, u_des)
+        return STATUS_FALLBACK, _distance(u_out, u_des)
     for i in range(n):
         t[i] = u_des[i] if method == 0 else u_out[i]
     feasible = project_halfspace_box(a, b, t, lo, hi, u_out)
     corr = _distance(u_out, u_des)
     if not feasible:
-        return 2, corr
+        return STATUS_INFEASIBLE, corr
     if method == 0:  # exact: any change is an intervention
         for i in range(n):
             if u_out[i] != u_des[i]:
-                return 1, corr
-        return 0, corr
+                return STATUS_INTERVENED, corr
+        return STATUS_SOLVED, corr
     # the smooth methods' own threshold (apply_filter), so that a nominal at the bound far
     # from the constraint counts as solved whether or not bounds are set
     bb = 0.0
     for i in range(n):
         bb += b[i] * b[i]
-    return (1 if corr > 1e-9 * (1.0 + math.sqrt(bb)) else 0), corr
+    return (STATUS_INTERVENED if corr > 1e-9 * (1.0 + math.sqrt(bb)) else STATUS_SOLVED), corr
 
 
 @njit_inline
@@ -279,9 +283,6 @@ def action_nominal(x, a, p, nom, out):
         out[i] = a[i]
 
 
-# Layout of a filter feedback's parameter vector: the header, the nominal's parameters, then the
-# input bounds (lo, hi) and scratch vectors (see the template's ``_views``).
-_FP_ALPHA, _FP_ETA, _FP_SIGMA, _FP_METHOD, _FP_NNOM, _FP_BOUNDED, _FP_HEAD = 0, 1, 2, 3, 4, 5, 6
 
 
 @njit
@@ -311,9 +312,8 @@ def _build_filter_kernel(system_type: type[SlowFastSystem], barrier: Callable[..
                 "model_barrier": (k.reduced_affine_barrier if k.reduced_affine_barrier is not None
                                   else _no_model_barrier)}
     constants = {"n_x": system_type.n_x, "n_u": system_type.n_u}
-    shared = {name: f"sp_gym.safety.filters:{name}" for name in (
-        "apply_filter_bounded", "_FP_ALPHA", "_FP_ETA", "_FP_SIGMA", "_FP_METHOD", "_FP_NNOM",
-        "_FP_BOUNDED", "_FP_HEAD")}
+    # the template imports the FP_* layout and the STAT_* slots from sp_gym._layout itself
+    shared = {"apply_filter_bounded": "sp_gym.safety.filters:apply_filter_bounded"}
     mod = _codegen.instantiate("sp_gym.safety._filter_template", bindings, constants, shared)
     return mod.kernel_fused if fused else mod.kernel
 
@@ -351,8 +351,9 @@ def filter_feedback(system: SlowFastSystem, method: str = "qp", alpha: float | N
         _KERNELS[key] = _build_filter_kernel(type(system), barrier, nominal)
     nom = np.asarray(nominal_params, dtype=np.float64).reshape(-1)
     n_x, n_u = system.n_x, system.n_u
-    scratch = 2 * n_x + n_x * n_u + 3 * n_u
+    scratch = filter_scratch_size(n_x, n_u)
     lo, hi = bounds if bounds is not None else (np.zeros(n_u), np.zeros(n_u))
+    # the FP_* block of sp_gym._layout, in order (FP_ALPHA ... FP_BOUNDED, then from FP_HEAD)
     fp = np.concatenate([[alpha, eta, sigma, method_code, nom.shape[0], bounds is not None], nom,
                          lo, hi, np.zeros(scratch)])
     own_barrier = barrier is type(system).kernels.barrier
@@ -508,12 +509,8 @@ def python_filter_feedback(flt: CBFFilter | OSQPFilter,
         res = flt(x, ud)
         u_out[:] = res.u
         stats[STAT_EVALS] += 1.0
-        if res.status == FilterStatus.INTERVENED:
-            stats[STAT_INTERVENED] += 1.0
-        elif res.status == FilterStatus.INFEASIBLE:
-            stats[STAT_INFEASIBLE] += 1.0
-        elif res.status == FilterStatus.FALLBACK:
-            stats[STAT_FALLBACK] += 1.0
+        if res.status != FilterStatus.SOLVED:
+            stats[STAT_OF_STATUS[res.status]] += 1.0
         stats[STAT_MAX_CORRECTION] = max(stats[STAT_MAX_CORRECTION], res.correction)
 
     return Feedback(kernel, np.zeros(0), f"python-{type(flt).__name__}")

@@ -201,38 +201,69 @@ def _accel(x, tau1, tau2, p, out):
     return _accel_trig(x, tau1, tau2, s1, s2, c2, s12, p, out)
 
 
+@njit_inline
+def motor_torque(ki, b, i, w):
+    r"""The net joint torque :math:`K_I I - B\omega` of one motor-driven joint.
+
+    The one copy of the motor's mechanical side: ``slow``, ``slow_constraints`` and the lane
+    stepper (:mod:`sp_gym._arm_lanes`) call it.
+    """
+    return ki * i - b * w
+
+
+@njit_inline
+def motor_voltage_balance(u, i, w, r, kw):
+    r"""The motor's electrical equation :math:`L\dot I = V - R I - K_\omega\omega` (its right
+    side) for one joint: the one copy, called by ``fast`` and the lane stepper."""
+    return u - r * i - kw * w
+
+
+@njit_inline
+def motor_current_eq(u, w, r, kw):
+    r""":math:`I_{eq} = R^{-1}(V - K_\omega\omega)`, the zero of :func:`motor_voltage_balance`."""
+    return (u - kw * w) / r
+
+
+@njit_inline
+def input_gain(k, m11, m12, m22):
+    r"""The velocity rows ``(B20, B21, B30, B31)`` of ``k adj(M)``: with :math:`k = K_I/\det M`
+    the input matrix :math:`B = \partial f/\partial I = K_I M^{-1}` (with
+    :math:`k = K_I/(R\det M)` the reduced model's :math:`G = \partial f/\partial V`).
+
+    The one copy of ``B``: :func:`slow_jac_z`, the fused kernels and the lane stepper call it.
+    """
+    return k * m22, -k * m12, -k * m12, k * m11
+
+
 @njit
 def slow(x, z, u, p, out):
     b, ki = p[_B], p[_KI]
-    _accel(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], p, out)
+    _accel(x, motor_torque(ki, b, z[0], x[2]), motor_torque(ki, b, z[1], x[3]), p, out)
 
 
 @njit
 def fast(z, x, u, p, out):
     r, kw = p[_R], p[_KW]
-    out[0] = u[0] - r * z[0] - kw * x[2]
-    out[1] = u[1] - r * z[1] - kw * x[3]
+    out[0] = motor_voltage_balance(u[0], z[0], x[2], r, kw)
+    out[1] = motor_voltage_balance(u[1], z[1], x[3], r, kw)
 
 
 @njit
 def z_eq(x, u, p, out):
     r, kw = p[_R], p[_KW]
-    out[0] = (u[0] - kw * x[2]) / r
-    out[1] = (u[1] - kw * x[3]) / r
+    out[0] = motor_current_eq(u[0], x[2], r, kw)
+    out[1] = motor_current_eq(u[1], x[3], r, kw)
 
 
 @njit_inline
 def _input_block(k, m11, m12, m22, out):
-    """``out = [[0, 0], [0, 0], k adj(M)]``: ``k M^{-1} det M`` in the velocity rows, the shape
-    of both ``B = df/dI`` and the reduced model's ``G = df/dV``."""
+    """``out = [[0, 0], [0, 0], k adj(M)]`` (:func:`input_gain` in the velocity rows), the
+    shape of both ``B = df/dI`` and the reduced model's ``G = df/dV``."""
     out[0, 0] = 0.0
     out[0, 1] = 0.0
     out[1, 0] = 0.0
     out[1, 1] = 0.0
-    out[2, 0] = k * m22
-    out[2, 1] = -k * m12
-    out[3, 0] = -k * m12
-    out[3, 1] = k * m11
+    out[2, 0], out[2, 1], out[3, 0], out[3, 1] = input_gain(k, m11, m12, m22)
 
 
 @njit
@@ -284,8 +315,46 @@ def obstacle_value(px, py, k, p):
 
 @njit_inline
 def joint_limit_values(q1, q2, p):
-    r"""The four joint-limit constraints :math:`\bar h_1, \ldots, \bar h_4`."""
+    r"""The four joint-limit constraints :math:`\bar h_1, \ldots, \bar h_4`.
+
+    The one encoding of the joint limits: constraint ``j`` is affine in ``q``, with gradient
+    ``JOINT_LIMIT_SIGN[j]`` along the axis ``JOINT_LIMIT_AXIS[j]`` and zero Hessian
+    (``constraints_q``, the barrier and the lane stepper all take them from here).
+    """
     return q1 - p[_QMIN1], p[_QMAX1] - q1, q2 - p[_QMIN2], p[_QMAX2] - q2
+
+
+#: The joint each limit constrains and the sign of its gradient (see :func:`joint_limit_values`).
+JOINT_LIMIT_AXIS = (0, 0, 1, 1)
+JOINT_LIMIT_SIGN = (1.0, -1.0, 1.0, -1.0)
+
+
+@njit_inline
+def end_effector_jets(s1, c1, s12, c12, l):
+    """The end effector :math:`p(q)`, its Jacobian and second derivatives given the angles'
+    sines and cosines: ``(px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01, hy11)``
+    (``j_ka = dp_k/dq_a``, ``hx_ab = d2 px/dq_a dq_b``, ``hy_ab`` likewise)."""
+    px, py = l * (s1 + s12), -l * (c1 + c12)
+    j00, j01 = l * (c1 + c12), l * c12
+    j10, j11 = l * (s1 + s12), l * s12
+    hx00, hx01, hx11 = -l * (s1 + s12), -l * s12, -l * s12
+    hy00, hy01, hy11 = l * (c1 + c12), l * c12, l * c12
+    return px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01, hy11
+
+
+@njit_inline
+def obstacle_gradient(dx, dy, j00, j01, j10, j11):
+    r"""The gradient in :math:`q` of :math:`\|p - c\|^2 - r^2`, ``d = p - c`` (the one copy:
+    ``constraints_q`` and the barrier)."""
+    return 2.0 * (j00 * dx + j10 * dy), 2.0 * (j01 * dx + j11 * dy)
+
+
+@njit_inline
+def obstacle_hessian(dx, dy, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01, hy11):
+    r"""The Hessian ``(H00, H01, H11)`` in :math:`q` of :math:`\|p - c\|^2 - r^2`."""
+    return (2.0 * (j00 * j00 + j10 * j10 + dx * hx00 + dy * hy00),
+            2.0 * (j00 * j01 + j10 * j11 + dx * hx01 + dy * hy01),
+            2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11))
 
 
 @njit_inline
@@ -308,7 +377,8 @@ def _slow_and_constraints(x, z, p, out, cval):
     angles; returns ``(m11, m12, m22, det M)``."""
     s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
     b, ki = p[_B], p[_KI]
-    mass = _accel_trig(x, ki * z[0] - b * x[2], ki * z[1] - b * x[3], s1, s2, c2, s12, p, out)
+    mass = _accel_trig(x, motor_torque(ki, b, z[0], x[2]), motor_torque(ki, b, z[1], x[3]),
+                       s1, s2, c2, s12, p, out)
     _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
     return mass
 
@@ -329,21 +399,15 @@ def slow_constraints_jac(x, z, u, p, out, cval, B):
 @njit
 def constraints_q(q1, q2, p, val, grad, hess):
     """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
-    l = p[_L]
     s1, c1, _, _, s12, c12 = angles(q1, q2)
-    px, py = l * (s1 + s12), -l * (c1 + c12)
-    # Jacobian of p(q) and second derivatives d2p_k / dq_a dq_b.
-    j00, j01 = l * (c1 + c12), l * c12
-    j10, j11 = l * (s1 + s12), l * s12
-    hx00, hx01, hx11 = -l * (s1 + s12), -l * s12, -l * s12
-    hy00, hy01, hy11 = l * (c1 + c12), l * c12, l * c12
-    signs = (1.0, -1.0, 1.0, -1.0)
-    offs = (-p[_QMIN1], p[_QMAX1], -p[_QMIN2], p[_QMAX2])
+    (px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01,
+     hy11) = end_effector_jets(s1, c1, s12, c12, p[_L])
+    lim = joint_limit_values(q1, q2, p)
     for j in range(4):
-        a = j // 2
-        val[j] = signs[j] * (q1 if a == 0 else q2) + offs[j]
-        grad[j, 0] = signs[j] if a == 0 else 0.0
-        grad[j, 1] = signs[j] if a == 1 else 0.0
+        axis, sign = JOINT_LIMIT_AXIS[j], JOINT_LIMIT_SIGN[j]
+        val[j] = lim[j]
+        grad[j, 0] = sign if axis == 0 else 0.0
+        grad[j, 1] = sign if axis == 1 else 0.0
         hess[j, 0, 0] = 0.0
         hess[j, 0, 1] = 0.0
         hess[j, 1, 0] = 0.0
@@ -351,15 +415,14 @@ def constraints_q(q1, q2, p, val, grad, hess):
     r2 = p[_RADIUS] * p[_RADIUS]
     for k in range(int(p[_NOBS])):
         j = 4 + k
-        dx = px - p[_C0 + 2 * k]
-        dy = py - p[_C0 + 2 * k + 1]
-        val[j] = dx * dx + dy * dy - r2
-        grad[j, 0] = 2.0 * (j00 * dx + j10 * dy)
-        grad[j, 1] = 2.0 * (j01 * dx + j11 * dy)
-        hess[j, 0, 0] = 2.0 * (j00 * j00 + j10 * j10 + dx * hx00 + dy * hy00)
-        hess[j, 0, 1] = 2.0 * (j00 * j01 + j10 * j11 + dx * hx01 + dy * hy01)
+        cx, cy = p[_C0 + 2 * k], p[_C0 + 2 * k + 1]
+        dx = px - cx
+        dy = py - cy
+        val[j] = obstacle_distance(px, py, cx, cy, r2)
+        grad[j, 0], grad[j, 1] = obstacle_gradient(dx, dy, j00, j01, j10, j11)
+        hess[j, 0, 0], hess[j, 0, 1], hess[j, 1, 1] = obstacle_hessian(
+            dx, dy, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01, hy11)
         hess[j, 1, 0] = hess[j, 0, 1]
-        hess[j, 1, 1] = 2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11)
 
 
 @njit_alloc
@@ -425,22 +488,21 @@ def barrier_value_trig(q1, q2, w1, w2, p, s1, c1, s12, c12, scratch):
 def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
     """The barrier's soft minimum, and with ``with_grad`` (a constant at each call site) its
     gradient into ``grad``: the value does not depend on it."""
-    gamma, rho, l = p[_GAMMA], p[_RHO], p[_L]
+    gamma, rho = p[_GAMMA], p[_RHO]
     m = math.inf
     s = 0.0
     g0 = 0.0
     g1 = 0.0
     g2 = 0.0
     g3 = 0.0
-    # joint limits: hbar = +-(q_a - bound), gradient +-e_a, zero Hessian
+    # joint limits: gradient sign * e_axis, zero Hessian (see joint_limit_values)
+    lim = joint_limit_values(q1, q2, p)
     for j in range(4):
-        sign = 1.0 if j % 2 == 0 else -1.0
-        if j < 2:
-            v = sign * (q1 - (p[_QMIN1] if j == 0 else p[_QMAX1]))
+        sign, v = JOINT_LIMIT_SIGN[j], lim[j]
+        if JOINT_LIMIT_AXIS[j] == 0:
             hj = sign * w1 + gamma * v
             d0, d1, d2, d3 = gamma * sign, 0.0, sign, 0.0
         else:
-            v = sign * (q2 - (p[_QMIN2] if j == 2 else p[_QMAX2]))
             hj = sign * w2 + gamma * v
             d0, d1, d2, d3 = 0.0, gamma * sign, 0.0, sign
         m, s, a, b = soft_min_update(m, s, hj, rho)
@@ -449,18 +511,15 @@ def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
             g1 = a * g1 + b * d1
             g2 = a * g2 + b * d2
             g3 = a * g3 + b * d3
-    px, py = l * (s1 + s12), -l * (c1 + c12)
-    j00, j01 = l * (c1 + c12), l * c12
-    j10, j11 = l * (s1 + s12), l * s12
-    hx00, hx01, hx11 = -l * (s1 + s12), -l * s12, -l * s12
-    hy00, hy01, hy11 = l * (c1 + c12), l * c12, l * c12
+    (px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01,
+     hy11) = end_effector_jets(s1, c1, s12, c12, p[_L])
     r2 = p[_RADIUS] * p[_RADIUS]
     for k in range(int(p[_NOBS])):
-        dx = px - p[_C0 + 2 * k]
-        dy = py - p[_C0 + 2 * k + 1]
-        v = dx * dx + dy * dy - r2
-        ga = 2.0 * (j00 * dx + j10 * dy)
-        gb = 2.0 * (j01 * dx + j11 * dy)
+        cx, cy = p[_C0 + 2 * k], p[_C0 + 2 * k + 1]
+        dx = px - cx
+        dy = py - cy
+        v = obstacle_distance(px, py, cx, cy, r2)
+        ga, gb = obstacle_gradient(dx, dy, j00, j01, j10, j11)
         hj = ga * w1 + gb * w2 + gamma * v
         m, s, a, b = soft_min_update(m, s, hj, rho)
         if not with_grad:
@@ -471,9 +530,8 @@ def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
             g2 *= a
             g3 *= a
         if b != 0.0:  # the Hessian only for terms with weight (usually one or two of nine)
-            haa = 2.0 * (j00 * j00 + j10 * j10 + dx * hx00 + dy * hy00)
-            hab = 2.0 * (j00 * j01 + j10 * j11 + dx * hx01 + dy * hy01)
-            hbb = 2.0 * (j01 * j01 + j11 * j11 + dx * hx11 + dy * hy11)
+            haa, hab, hbb = obstacle_hessian(dx, dy, j00, j01, j10, j11, hx00, hx01, hx11,
+                                             hy00, hy01, hy11)
             g0 += b * (haa * w1 + hab * w2 + gamma * ga)
             g1 += b * (hab * w1 + hbb * w2 + gamma * gb)
             g2 += b * ga
@@ -491,17 +549,24 @@ def fast_in_mode(z, x, u, p, z_ref, out):
     fast(z, x, u, p, out)
 
 
+@njit_inline
+def _pd_voltages(x, kp, kd, qt1, qt2, p):
+    """The PD-with-gravity-compensation voltages of :func:`pd_voltage` (the one copy, also
+    behind :func:`pd_nominal`)."""
+    s1, _, _, _, s12, _ = angles(x[0], x[1])
+    g1, g2 = _gravity(s1, s12, p)
+    s = p[_R] / p[_KI]
+    return (s * (kp * (qt1 - x[0]) - kd * x[2] + g1) + p[_KW] * x[2],
+            s * (kp * (qt2 - x[1]) - kd * x[3] + g2) + p[_KW] * x[3])
+
+
 @njit
 def pd_voltage(x, q_target, kp, kd, p, out):
     """The paper's nominal: PD with gravity compensation mapped to voltage through the reduced model.
 
     :math:`V = R K_I^{-1}(K_p(q_t - q) - K_d\\omega + G(q)) + K_\\omega\\omega`.
     """
-    s1, _, _, _, s12, _ = angles(x[0], x[1])
-    g1, g2 = _gravity(s1, s12, p)
-    s = p[_R] / p[_KI]
-    out[0] = s * (kp * (q_target[0] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2]
-    out[1] = s * (kp * (q_target[1] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3]
+    out[0], out[1] = _pd_voltages(x, kp, kd, q_target[0], q_target[1], p)
 
 
 @njit
@@ -510,12 +575,9 @@ def pd_nominal(x, a, p, nom, out):
 
     ``nom = (Kp, Kd, q_target_1, q_target_2)``; ``u_des = pd_voltage(x) + a``.
     """
-    s1, _, _, _, s12, _ = angles(x[0], x[1])
-    g1, g2 = _gravity(s1, s12, p)
-    s = p[_R] / p[_KI]
-    kp, kd = nom[0], nom[1]
-    out[0] = s * (kp * (nom[2] - x[0]) - kd * x[2] + g1) + p[_KW] * x[2] + a[0]
-    out[1] = s * (kp * (nom[3] - x[1]) - kd * x[3] + g2) + p[_KW] * x[3] + a[1]
+    v1, v2 = _pd_voltages(x, nom[0], nom[1], nom[2], nom[3], p)
+    out[0] = v1 + a[0]
+    out[1] = v2 + a[1]
 
 
 @njit
