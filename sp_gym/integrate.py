@@ -85,9 +85,9 @@ from sp_gym._layout import (
 from sp_gym.systems.base import SlowFastSystem
 
 __all__ = [
-    "DEFAULT_ATOL", "DEFAULT_RTOL", "FLOAT32_MAX", "HOLD", "Feedback", "Integrator", "Layout", "etd_coefficients",
-    "etd_combine", "etd_stage", "fast_offset_energy", "get_stepper", "n_substeps", "phi1234",
-    "python_feedback", "rk4_increment",
+    "DEFAULT_ATOL", "DEFAULT_RTOL", "FLOAT32_MAX", "HOLD", "Feedback", "Integrator", "Layout",
+    "etd_coefficients", "etd_combine", "etd_stage", "fast_offset_energy", "get_stepper",
+    "n_substeps", "phi1234", "python_feedback", "rk4_increment",
     # the context's layout, re-exported from sp_gym._layout (the envs and wrappers read the
     # output block and the statistics by name)
     "ADAPT_H_LAST", "HDR_ATOL", "HDR_EPS", "HDR_P", "HDR_RTOL", "N_COEF", "N_STATS",
@@ -146,8 +146,9 @@ def etd_coefficients(diag, eps, h, out):
     :math:`h(4\\varphi_3 - \\varphi_2)(v)`, and couple into the slow components through
     :math:`B = \\partial f/\\partial z` with the index-shifted scalars (odd rows)
     :math:`h\\varphi_1(v)`, :math:`\\tfrac h2\\varphi_1(v/2)`, :math:`\\tfrac{h^2}4\\varphi_2(v/2)`,
-    :math:`h^2(\\varphi_2 - 3\\varphi_3 + 4\\varphi_4)(v)`, :math:`2h^2(\\varphi_3 - 2\\varphi_4)(v)`,
-    :math:`h^2(4\\varphi_4 - \\varphi_3)(v)`. (For :math:`M = [[0, B],[0, C]]`,
+    :math:`h^2(\\varphi_2 - 3\\varphi_3 + 4\\varphi_4)(v)`,
+    :math:`2h^2(\\varphi_3 - 2\\varphi_4)(v)`, :math:`h^2(4\\varphi_4 - \\varphi_3)(v)`.
+    (For :math:`M = [[0, B],[0, C]]`,
     :math:`\\varphi_k(M) = [[I/k!, B\\varphi_{k+1}(C)],[0, \\varphi_k(C)]]`.)
     """
     hh = 0.5 * h
