@@ -30,7 +30,7 @@ try:  # pragma: no cover - exercised implicitly by every import
 
     HAVE_NUMBA: bool = os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
 except ImportError:  # pragma: no cover
-    _numba = None
+    _numba = None  # type: ignore[assignment]
     HAVE_NUMBA = False
 
 

@@ -183,7 +183,8 @@ def critical_eps(violates: Callable[[float], bool], grid: Sequence[float],
     return CriticalEps(hi, lo, n, monotone)
 
 
-def wilson_interval(successes: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+def wilson_interval(successes: int, trials: int,
+                    z: float = 1.959963984540054) -> tuple[float, float]:
     """Wilson score interval for a binomial proportion (95% by default)."""
     if trials <= 0:
         return (0.0, 1.0)
@@ -217,7 +218,8 @@ def parse_eps_grid(spec: str) -> list[float]:
             grid = [float(v) for v in spec.split(",") if v.strip()]
     except ValueError:
         raise InvalidParameterError(
-            f"eps grid must be 'start:stop:count' (e.g. 0.001:0.035:10) or a comma list, got {spec!r}"
+            "eps grid must be 'start:stop:count' (e.g. 0.001:0.035:10) or a comma list, "
+            f"got {spec!r}"
         ) from None
     if not grid or any(not math.isfinite(e) or e < 0 for e in grid):
         raise InvalidParameterError(f"eps grid values must be finite and >= 0, got {spec!r}")
@@ -262,7 +264,7 @@ def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale:
         env = CBFSafetyFilter(env, method=filter)
     env = SafetyMonitor(env)
     if rescale:
-        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)  # type: ignore[arg-type]
     return env
 
 
@@ -271,7 +273,8 @@ def _as_policy(policy: Any, deterministic: bool) -> Callable[[np.ndarray], np.nd
         return lambda obs: policy.predict(obs, deterministic=deterministic)[0]
     if callable(policy):
         return policy
-    raise TypeError(f"policy must be an SB3 model (with .predict) or a callable obs -> action, got {policy!r}")
+    raise TypeError("policy must be an SB3 model (with .predict) or a callable obs -> action, "
+                    f"got {policy!r}")
 
 
 def violation_rates(policy: Any, env_id: str, eps: Sequence[float], episodes: int, seed: int,
@@ -385,7 +388,9 @@ def make_vector_env(env_id: str, eps: Sequence[float] | None, filter: str = "qp"
 
         with warnings.catch_warnings():  # float64 bounds of the [-1, 1] box; same box batched
             warnings.simplefilter("ignore", UserWarning)
-            single, _, func = rescale_box(venv.unwrapped.single_action_space,
+            space = venv.unwrapped.single_action_space
+            assert isinstance(space, gym.spaces.Box)
+            single, _, func = rescale_box(space,
                                           np.float32(-1.0), np.float32(1.0))
             venv = gym.wrappers.vector.TransformAction(venv, func, batch_space(single, n),
                                                        single_action_space=single)
@@ -396,7 +401,8 @@ def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str
                             eps: list[float], episodes: int, seed: int, filter: str,
                             rescale: bool, obs_transform: Callable[[np.ndarray], np.ndarray] | None,
                             env_kwargs: dict[str, Any]) -> list[dict[str, Any]]:
-    grid = np.repeat(np.asarray(eps), episodes)  # env j: eps index j // episodes, episode j % episodes
+    # env j: eps index j // episodes, episode j % episodes
+    grid = np.repeat(np.asarray(eps), episodes)
     venv = make_vector_env(env_id, list(grid), filter, rescale, **env_kwargs)
     n = grid.size
     seeds = [seed + (j % episodes) for j in range(n)]
@@ -433,7 +439,8 @@ def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str
             "eps": float(e), "episodes": episodes, "violations": v,
             "violation_rate": v / episodes, "ci_low": lo, "ci_high": hi,
             "mean_return": float(returns[sl].mean()), "success_rate": float(success[sl].mean()),
-            "mean_min_margin": float(margin[sl].mean()), "worst_min_margin": float(margin[sl].min()),
+            "mean_min_margin": float(margin[sl].mean()),
+            "worst_min_margin": float(margin[sl].min()),
             "intervention_rate": float(interventions[sl].sum() / max(steps[sl].sum(), 1)),
         })
     return out

@@ -454,6 +454,8 @@ class CBFFilter:
             system, method, alpha, eta, sigma)
         self.bounds = check_bounds(system.n_u, u_min, u_max)
         n_u = system.n_u
+        self._lo: np.ndarray
+        self._hi: np.ndarray
         self._lo, self._hi = self.bounds if self.bounds is not None else (np.zeros(n_u),) * 2
         self._scratch = np.empty(n_u)
         self.barrier = barrier
@@ -558,6 +560,8 @@ class OSQPFilter:
         n_u = system.n_u
         self.n_c = system.n_constraints if self.components else 1
         bounds = check_bounds(n_u, u_min, u_max)
+        self.u_min: np.ndarray | None
+        self.u_max: np.ndarray | None
         self.u_min, self.u_max = (None, None) if bounds is None else bounds
         n_b = 0 if bounds is None else n_u
         self._n_rows = self.n_c + n_b
@@ -649,7 +653,8 @@ class OSQPFilter:
             self.n_failed += 1
             return FilterResult(ud.copy(), FilterStatus.FALLBACK, 0.0, float("nan"))
         residual0 = float(np.min(a + bmat @ ud))
-        in_box = self.u_max is None or bool(np.all((self.u_min <= ud) & (ud <= self.u_max)))
+        in_box = (self.u_min is None or self.u_max is None
+                  or bool(np.all((self.u_min <= ud) & (ud <= self.u_max))))
         if residual0 >= 0.0 and in_box:
             return FilterResult(ud.copy(), FilterStatus.SOLVED, 0.0, residual0)
         dense = np.zeros((self._n_rows, n_u))

@@ -10,13 +10,14 @@ input :math:`u = V` (V):
 
 with :math:`L = \epsilon I_2` the inductance. The equilibrium is
 :math:`I_{eq} = R^{-1}(V - K_\omega\omega)` and the reduced model (eq. 9) is
-:math:`\dot\omega = M^{-1}(K_I R^{-1} V - B_f\omega - C\omega - G)`, :math:`B_f = B + K_I R^{-1}K_\omega`.
+:math:`\dot\omega = M^{-1}(K_I R^{-1} V - B_f\omega - C\omega - G)`,
+:math:`B_f = B + K_I R^{-1}K_\omega`.
 
 Geometry: the arm moves in the vertical plane, gravity :math:`g` along :math:`-y`, :math:`q = 0`
 hangs straight down, :math:`q_1` is counter-clockwise from the :math:`-y` axis, and the end
-effector is :math:`p(q) = (l\sin q_1 + l\sin(q_1+q_2),\ -l\cos q_1 - l\cos(q_1+q_2))`. With identical
-links of mass :math:`m`, length :math:`l`, centre of mass at :math:`l_c` and inertia :math:`J` about
-it, the standard two-link terms are
+effector is :math:`p(q) = (l\sin q_1 + l\sin(q_1+q_2),\ -l\cos q_1 - l\cos(q_1+q_2))`. With
+identical links of mass :math:`m`, length :math:`l`, centre of mass at :math:`l_c` and inertia
+:math:`J` about it, the standard two-link terms are
 
 .. math::
     M = \begin{bmatrix} 2J + m(2l_c^2 + l^2 + 2 l l_c\cos q_2) & J + m(l_c^2 + l l_c\cos q_2)\\
@@ -96,7 +97,8 @@ class ArmParams:
     rho: float = 50.0
 
     def __post_init__(self) -> None:
-        for name in ("m", "l", "lc", "J", "R", "K_I", "K_w", "obstacle_radius", "hocbf_gamma", "rho"):
+        for name in ("m", "l", "lc", "J", "R", "K_I", "K_w", "obstacle_radius", "hocbf_gamma",
+                     "rho"):
             check_finite_positive(name, getattr(self, name))
         for name in ("g", "b"):
             check_finite_positive(name, getattr(self, name), allow_zero=True)
@@ -104,7 +106,8 @@ class ArmParams:
         qmax = check_float_array("q_max", self.q_max, (2,), "two finite angles (rad)")
         if not np.all(qmin < qmax):
             raise InvalidParameterError(
-                f"q_min and q_max must be pairs (rad) with q_min < q_max, got {self.q_min}, {self.q_max}"
+                "q_min and q_max must be pairs (rad) with q_min < q_max, "
+                f"got {self.q_min}, {self.q_max}"
             )
         try:
             c = np.asarray(self.obstacle_centres, float)
@@ -112,7 +115,8 @@ class ArmParams:
             c = np.zeros(0)
         if c.ndim != 2 or c.shape[1] != 2 or not np.all(np.isfinite(c)):
             raise InvalidParameterError(
-                f"obstacle_centres must be a sequence of finite (x, y) pairs, got {self.obstacle_centres}"
+                "obstacle_centres must be a sequence of finite (x, y) pairs, "
+                f"got {self.obstacle_centres}"
             )
 
     def pack(self) -> np.ndarray:
@@ -561,7 +565,8 @@ def _pd_voltages(x, kp, kd, qt1, qt2, p):
 
 @njit
 def pd_voltage(x, q_target, kp, kd, p, out):
-    """The paper's nominal: PD with gravity compensation mapped to voltage through the reduced model.
+    """The paper's nominal: PD with gravity compensation mapped to voltage through the reduced
+    model.
 
     :math:`V = R K_I^{-1}(K_p(q_t - q) - K_d\\omega + G(q)) + K_\\omega\\omega`.
     """
@@ -641,7 +646,8 @@ class ArmSystem(SlowFastSystem):
         return 2.0
 
     def barrier_components(self, x: Any) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
-        """The 9 HOCBFs :math:`h_j = \\nabla\\bar h_j^\\top\\omega + \\gamma\\bar h_j` and gradients."""
+        """The 9 HOCBFs :math:`h_j = \\nabla\\bar h_j^\\top\\omega + \\gamma\\bar h_j` and
+        their gradients."""
         h = np.empty(self.n_constraints)
         g = np.empty((self.n_constraints, 4))
         hocbf_values(self._vec(x, 4, "x"), self.p, h, g)
@@ -653,7 +659,8 @@ class ArmSystem(SlowFastSystem):
     def energy(self, x: np.ndarray) -> float:
         return float(energy(np.asarray(x, float), self.p))
 
-    def pd_voltage(self, x: np.ndarray, q_target: np.ndarray, kp: float = 10.0, kd: float = 4.0) -> np.ndarray:
+    def pd_voltage(self, x: np.ndarray, q_target: np.ndarray, kp: float = 10.0,
+                   kd: float = 4.0) -> np.ndarray:
         out = np.empty(2)
         pd_voltage(np.asarray(x, float), np.asarray(q_target, float), kp, kd, self.p, out)
         return out
