@@ -142,7 +142,7 @@ class CartSystem(SlowFastSystem):
 # -- 4. the environment -------------------------------------------------------------------------
 
 @njit
-def reward_kernel(Y, A, prm, out):
+def cart_reward(Y, A, prm, out):
     """r = -((p - p_target)^2 + w_v v^2 + w_a V^2) for each row; prm = (p_target, w_v, w_a)."""
     for i in range(Y.shape[0]):
         e = Y[i, 0] - prm[0]
@@ -164,13 +164,13 @@ class DCMotorCartEnv(SlowFastEnv):
         self.action_space = spaces.Box(-12.0, 12.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32)
 
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         return np.array([rng.uniform(-0.5, 0.0), 0.0, 0.0])
 
-    def _reward_kernel(self) -> tuple[Any, np.ndarray]:
-        return reward_kernel, np.array([self.p_target, 0.01, 1e-3])
+    def reward_kernel(self) -> tuple[Any, np.ndarray]:
+        return cart_reward, np.array([self.p_target, 0.01, 1e-3])
 
-    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+    def success_batch(self, y: np.ndarray) -> np.ndarray:
         return np.abs(y[:, 0] - min(self.p_target, self.system.params.p_max)) < 0.05
 
 

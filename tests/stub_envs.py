@@ -90,7 +90,7 @@ class RecordingSystemEnv(SlowFastEnv):
         self.action_space = spaces.Box(-5.0, 5.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
 
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         return np.array([0.5, 0.5])
 
     def _reward(self, a: np.ndarray) -> float:

@@ -49,7 +49,7 @@ def _states(env: gym.Env, n: int, seed: int) -> list[np.ndarray]:
     """``n`` states near the env's starts: its initial-state draws, perturbed."""
     rng = np.random.default_rng(seed)
     base = env.unwrapped
-    return [base._initial_state(rng) + rng.normal(0.0, 0.2, base._integrator.y.shape)
+    return [base.initial_state(rng) + rng.normal(0.0, 0.2, base.integrator.y.shape)
             for _ in range(n)]
 
 

@@ -83,12 +83,12 @@ def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
         rhs = _rhs(eps, volt) if eps > 0 else _rhs_reduced(volt)
         sol = solve_ivp(rhs, (0.0, 0.05), y_ref, method="Radau", rtol=1e-10, atol=1e-12)
         y_ref = sol.y[:, -1]
-        got = env._integrator.y if eps > 0 else env._integrator.y[:2]
+        got = env.integrator.y if eps > 0 else env.integrator.y[:2]
         worst = max(worst, float(np.linalg.norm(got - y_ref) / np.linalg.norm(y_ref)))
     assert worst < 1e-6, worst
     if eps == 0.0:  # the reduced model's current is algebraic: I = I_eq(x, V)
-        i_eq = (pieces[-1] - K * env._integrator.y[1]) / R
-        assert env._integrator.y[2] == pytest.approx(i_eq, rel=1e-6)
+        i_eq = (pieces[-1] - K * env.integrator.y[1]) / R
+        assert env.integrator.y[2] == pytest.approx(i_eq, rel=1e-6)
 
 
 def test_violation_rates_filter_keeps_the_cart_off_the_wall(example) -> None:

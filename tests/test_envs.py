@@ -467,7 +467,7 @@ def test_arm_wide_start_distribution_is_safe_and_covers_the_swing() -> None:
     q = []
     for seed in range(300):
         obs, info = env.reset(seed=seed)
-        y = env.unwrapped._integrator.y
+        y = env.unwrapped.integrator.y
         system.kernels.constraint_values(y[:4], system.p, margins)
         assert margins.min() >= 0.0 and info["min_margin"] >= 0.0
         assert np.all(y[2:] == 0.0)  # at rest, no current
@@ -484,7 +484,7 @@ def test_arm_default_start_stream_is_unchanged() -> None:
     env.reset(seed=7)
     rng = np.random.default_rng(7)
     expected = [rng.uniform(0.0, 0.01), rng.uniform(-0.01, 0.01)]
-    np.testing.assert_array_equal(env.unwrapped._integrator.y[:2], expected)
+    np.testing.assert_array_equal(env.unwrapped.integrator.y[:2], expected)
 
 
 @pytest.mark.parametrize("noise", [(1.0, 2.0, 3.0), (0.1, -0.1), (math.nan, 0.1)])
@@ -511,12 +511,12 @@ def _filtered_run(env: gym.Env, steps: int = 15) -> np.ndarray:
     rng = np.random.default_rng(3)
     for _ in range(steps):
         env.step(rng.uniform(-60.0, 60.0, 2))
-    return env.unwrapped._integrator.y.copy()
+    return env.unwrapped.integrator.y.copy()
 
 
 def test_rtol_atol_arguments_equal_set_tolerances() -> None:
     env = gym.make("sp_gym/ArmMotor-v0", eps=0.01, rtol=1e-9, atol=1e-11)
-    it = env.unwrapped._integrator
+    it = env.unwrapped.integrator
     assert (it.rtol, it.atol) == (1e-9, 1e-11)
     y_arg = _filtered_run(env)
     other = gym.make("sp_gym/ArmMotor-v0", eps=0.01)

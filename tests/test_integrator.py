@@ -232,8 +232,8 @@ def test_substeps_are_doubled_where_the_fast_part_is_stiff_on_the_substep_scale(
         assert n_substeps(plant, e, 0.01, 2) == max(
             2, math.ceil(0.01 * plant.explicit_rate * 20.0 / e - 1e-9))
     # the single env and the vector env use the rule
-    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-4).unwrapped._integrator.n_sub == 10
-    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-3).unwrapped._integrator.n_sub == 5
+    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-4).unwrapped.integrator.n_sub == 10
+    assert gym.make("sp_gym/ArmMotor-v0", eps=1e-3).unwrapped.integrator.n_sub == 5
 
 
 @pytest.mark.parametrize(

@@ -101,7 +101,7 @@ def test_arm_reward_has_the_documented_target_bonus(bonus: float, width: float,
     env.reset(seed=0, options={"state": start})
     a = np.array([3.0, -2.0], dtype=np.float32)
     _, r, _, _, _ = env.step(a)
-    y = env.unwrapped._integrator.y
+    y = env.unwrapped.integrator.y
     assert r == pytest.approx(_arm_reward(y, a.astype(float), bonus, width), rel=1e-12, abs=1e-12)
 
 
@@ -110,7 +110,7 @@ def test_arm_default_reward_is_the_documented_one() -> None:
     env.reset(seed=0, options={"state": [math.pi - 0.1, 0.05, 0.2, -0.1, 1.0, 0.0]})
     a = np.array([1.0, 2.0], dtype=np.float32)
     _, r, _, _, _ = env.step(a)
-    y = env.unwrapped._integrator.y
+    y = env.unwrapped.integrator.y
     assert r == pytest.approx(_arm_reward(y, a.astype(float), 2.0, math.radians(10.0)), rel=1e-12)
 
 

@@ -128,7 +128,7 @@ def test_one_batched_call_of_the_single_envs_stepper():
     step_ctx, step_batch = get_stepper(venv.unwrapped.system, HOLD)
     assert step_batch is not None
     assert venv._step_batch is step_batch
-    assert single.unwrapped._integrator._step is step_ctx
+    assert single.unwrapped.integrator._step is step_ctx
     # both entry points come from the same generated module (one copy of the physics)
     assert step_batch.py_func.__module__ == step_ctx.py_func.__module__
     calls = []
@@ -805,9 +805,9 @@ def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kw
     """Every env has a compiled reward kernel (so the workers compute the rewards), equal to
     its scalar ``_reward`` bit for bit."""
     env = gym.make(env_id, eps=1e-3, **kwargs).unwrapped
-    assert env._reward_kernel() is not None
+    assert env.reward_kernel() is not None
     rng = np.random.default_rng(8)
-    n_y = env._integrator.y.shape[0]
+    n_y = env.integrator.y.shape[0]
     n_u = env.action_space.shape[0]
     Y = rng.normal(0.0, 3.0, (64, n_y))
     Y[:, 0] = rng.uniform(-1, 4, 64)
@@ -815,7 +815,7 @@ def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kw
     batch = env._reward_batch(Y, A)
     single = []
     for y, a in zip(Y, A):
-        env._integrator.y[:] = y
+        env.integrator.y[:] = y
         single.append(env._reward(a))
     np.testing.assert_array_equal(batch, single)
     assert np.ptp(batch) > spread  # not constant
@@ -837,7 +837,7 @@ def test_vector_env_takes_the_single_envs_tolerances():
         env.reset(seed=i)
         for A in actions:
             env.step(A[i])
-        np.testing.assert_array_equal(env.unwrapped._integrator.y, base.Y[i])
+        np.testing.assert_array_equal(env.unwrapped.integrator.y, base.Y[i])
     # set_tolerances re-installs the filter with the new values
     base.set_tolerances(1e-7, 1e-9)
     np.testing.assert_array_equal(base.CTX[:, HDR_RTOL:HDR_ATOL + 1], [[1e-7, 1e-9]] * 2)

@@ -669,7 +669,7 @@ def _held_pd_run(method: str, steps: int, rtol: float | None) -> tuple[np.ndarra
     u = np.empty(2)
     xs, margins = [], []
     for _ in range(steps):
-        pd_voltage(base._integrator.x, np.array([math.pi, 0.0]), 10.0, 4.0, base.system.p, u)
+        pd_voltage(base.integrator.x, np.array([math.pi, 0.0]), 10.0, 4.0, base.system.p, u)
         _, _, _, _, info = env.step(u)
         xs.append(base.x)
         margins.append(info["min_margin"])

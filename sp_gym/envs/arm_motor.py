@@ -184,7 +184,7 @@ class ArmMotorEnv(SlowFastEnv):
         self.action_space = spaces.Box(-60.0, 60.0, shape=(2,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         n1, n2 = self.init_noise
         y = np.zeros(6)
         margins = np.empty(self.system.n_constraints)
@@ -200,12 +200,12 @@ class ArmMotorEnv(SlowFastEnv):
             f"no safe start in {_MAX_START_DRAWS} draws with init_noise={self.init_noise}; "
             "narrow it (the safe set is the joint box minus the obstacles)")
 
-    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+    def reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         prm = np.array([self.q_target[0], self.q_target[1], self.target_bonus,
                         self._inv_2sigma_sq, self.w_omega, self.w_action], dtype=np.float64)
         return _reward_batch_kernel, prm
 
-    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+    def success_batch(self, y: np.ndarray) -> np.ndarray:
         """Angle error :math:`\\|q - q_{target}\\| < 5^\\circ`."""
         return np.hypot(y[:, 0] - self.q_target[0], y[:, 1] - self.q_target[1]) < math.radians(5.0)
 

@@ -8,11 +8,11 @@ What a subclass writes (see ``docs/custom_system.md``):
 
 =========================== ==================================================================
 ``__init__``                build the system, call ``super().__init__``, set the two spaces
-``_initial_state(rng)``     a start ``y = (x, z)`` drawn with ``rng``
-``_reward_kernel()``        ``(kernel, params)``: the reward, written once for a batch
+``initial_state(rng)``     a start ``y = (x, z)`` drawn with ``rng``
+``reward_kernel()``        ``(kernel, params)``: the reward, written once for a batch
                             (``kernel(Y, A, params, out)``); the single env calls it with
                             ``N = 1``, the vector env with ``N = num_envs``
-``_success_batch(Y)``       task success of each row of ``Y`` (``bool`` array); the single
+``success_batch(Y)``       task success of each row of ``Y`` (``bool`` array); the single
                             env's :meth:`SlowFastEnv.is_success` is its ``N = 1`` case
 ``_draw(surface)``          optional: the picture (``render``)
 ``supports_cbf_filter``     optional class attribute (default ``True``)
@@ -56,7 +56,7 @@ INFO_KEYS: tuple[str, ...] = (
 def quadratic_reward_kernel(y, a, prm, out):
     """``-(w_e e^2 + w_a a_0^2)`` with ``e = y_0 - target`` for each row of ``y`` ``(N, n_y)``
     and ``a`` ``(N, n_u)``: the reward of the toy and the plant (their
-    :meth:`SlowFastEnv._reward_kernel`). ``prm = (target, w_e, w_a)``.
+    :meth:`SlowFastEnv.reward_kernel`). ``prm = (target, w_e, w_a)``.
     """
     target, w_e, w_a = prm[0], prm[1], prm[2]
     for i in range(y.shape[0]):
@@ -223,7 +223,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
     def set_eps(self, eps: float) -> None:
         """Change the timescale parameter (e.g. per episode); the state and feedback law stay."""
         eps = check_eps(eps)
-        self._check_eps_allowed(eps)
+        self.check_eps_allowed(eps)
         y = self._integrator.y.copy()
         it = self._integrator
         self._integrator = Integrator(self.system, eps, self.dt, self.substeps, it.feedback,
@@ -238,13 +238,26 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         atol = it.atol if atol is None else check_finite_positive("atol", atol)
         it.set_tolerances(rtol, atol)
 
-    def _check_eps_allowed(self, eps: float) -> None:
+    @property
+    def integrator(self) -> Integrator:
+        """The env's :class:`sp_gym.integrate.Integrator`: its full state ``y``, the installed
+        feedback law and step statistics. Read it freely; set a state with
+        ``reset(options={"state": y})`` and a law with :meth:`set_feedback`."""
+        return self._integrator
+
+    @property
+    def tolerances(self) -> tuple[float, float]:
+        """``(rtol, atol)`` of the adaptive sub-steps under a feedback law
+        (:meth:`set_tolerances`)."""
+        return self._integrator.rtol, self._integrator.atol
+
+    def check_eps_allowed(self, eps: float) -> None:
         """Hook: subclasses may restrict ``eps`` (e.g. the exact-QP plant needs ``eps = 0``)."""
 
     def is_success(self) -> bool:
         """Task success at the current state (env-specific; see each env's docstring): the
-        ``N = 1`` case of :meth:`_success_batch`."""
-        return bool(self._success_batch(self._integrator.y.reshape(1, -1))[0])
+        ``N = 1`` case of :meth:`success_batch`."""
+        return bool(self.success_batch(self._integrator.y.reshape(1, -1))[0])
 
     # -- gymnasium API -------------------------------------------------------------------------
     def reset(
@@ -264,7 +277,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                 "the only option is 'state'"
             )
         if state is None:
-            y = self._initial_state(self.np_random)
+            y = self.initial_state(self.np_random)
         else:
             y = np.asarray(state, dtype=np.float64).reshape(-1)
             n = self._integrator.y.shape[0]
@@ -273,7 +286,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                     f"options['state'] must be {n} finite numbers (x then z) within the float32 "
                     f"range of the observation, got {state!r}"
                 )
-        self._integrator.y[:] = self._prepare_state(y, self.eps)
+        self._integrator.y[:] = self.prepare_state(y, self.eps)
         self._integrator.reset_adaptation()
         self._reward_call = None  # reward parameters are read again at the next step
         info = self._reset_info()
@@ -369,7 +382,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         return {"eps": self.eps, "min_margin": margin, "min_margin_constraint": j,
                 "cost": 1.0 if margin < -self.violation_tol else 0.0, "h": h}
 
-    def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
+    def prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         """Hook: adjust a reset state (e.g. the reduced model making ``z`` algebraic)."""
         return y
 
@@ -378,14 +391,14 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _reward(self, a: np.ndarray) -> float:
         """The reward of the step just taken under action ``a``: the ``N = 1`` case of
-        :meth:`_reward_kernel` (so the single and the vector env agree bit for bit).
+        :meth:`reward_kernel` (so the single and the vector env agree bit for bit).
 
         The kernel's parameters are read at the first step after each :meth:`reset`, so an
         attribute the reward depends on (e.g. a target) may be changed between episodes.
         """
         call = self._reward_call
         if call is None:
-            kernel, params = self._reward_kernel()
+            kernel, params = self.reward_kernel()
             call = self._reward_call = (kernel, np.ascontiguousarray(params, np.float64),
                                         np.empty(1))
         call[0](self._integrator.y.reshape(1, -1), a.reshape(1, -1), call[1], call[2])
@@ -393,20 +406,20 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """The rewards of a batch ``(N, n_x + n_z)`` of states and ``(N, n_u)`` of actions (by
-        :meth:`_reward_kernel`)."""
-        kernel, params = self._reward_kernel()
+        :meth:`reward_kernel`)."""
+        kernel, params = self.reward_kernel()
         out = np.empty(y.shape[0])
         kernel(np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64),
                np.ascontiguousarray(params, np.float64), out)
         return out
 
     # -- to implement ----------------------------------------------------------------------------
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         """A start state ``y = (x, z)`` ``(n_x + n_z,)`` drawn with ``rng`` (the env's seeded
         generator)."""
-        raise NotImplementedError(f"{type(self).__name__} must implement _initial_state(rng)")
+        raise NotImplementedError(f"{type(self).__name__} must implement initial_state(rng)")
 
-    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+    def reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         """The reward, written once for a batch: ``(kernel, params)``.
 
         ``kernel(Y, A, params, out)`` writes the reward of each row of ``Y`` ``(N, n_x + n_z)``
@@ -416,13 +429,13 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         worker processes beside the stepper. The single env calls it with ``N = 1``.
         """
         raise NotImplementedError(
-            f"{type(self).__name__} must implement _reward_kernel() -> (kernel, params): the "
-            "batch reward kernel(Y, A, params, out) (see SlowFastEnv._reward_kernel)")
+            f"{type(self).__name__} must implement reward_kernel() -> (kernel, params): the "
+            "batch reward kernel(Y, A, params, out) (see SlowFastEnv.reward_kernel)")
 
-    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+    def success_batch(self, y: np.ndarray) -> np.ndarray:
         """Task success (``bool`` array ``(N,)``) of each row of ``y`` ``(N, n_x + n_z)``."""
         raise NotImplementedError(
-            f"{type(self).__name__} must implement _success_batch(Y) -> bool array (N,)")
+            f"{type(self).__name__} must implement success_batch(Y) -> bool array (N,)")
 
     def _draw(self, surface: Any) -> None:
         raise NotImplementedError

@@ -124,11 +124,11 @@ class PlantOptimizerEnv(SlowFastEnv):
         self.action_space = spaces.Box(-10.0, 10.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32)
 
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         n = self.init_noise
         return np.array([4.0 + (rng.uniform(-n, n) if n > 0 else 0.0), -3.0, 0.0])
 
-    def _prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
+    def prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         if eps == 0.0:  # the reduced model: z is the QP's KKT point for pi_des = u(0)
             y = y.copy()
             system = self.system
@@ -139,16 +139,16 @@ class PlantOptimizerEnv(SlowFastEnv):
     #: reward weights ``(w_e, w_a)``: ``r = -(w_e (x - x_target)^2 + w_a a^2)``
     _REWARD_WEIGHTS = (0.01, 0.001)
 
-    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+    def reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         return quadratic_reward_kernel, np.array([self.x_target, *self._REWARD_WEIGHTS])
 
-    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+    def success_batch(self, y: np.ndarray) -> np.ndarray:
         """``x`` within 0.5 of the reachable point nearest the target,
         ``clip(x_target, x_lo, x_hi)``."""
         prm = self.system.params
         return np.abs(y[:, 0] - np.clip(self.x_target, prm.x_lo, prm.x_hi)) < 0.5
 
-    def _check_eps_allowed(self, eps: float) -> None:
+    def check_eps_allowed(self, eps: float) -> None:
         if self.optimizer == "exact" and eps != 0.0:
             raise InvalidParameterError(
                 f'optimizer="exact" is the eps -> 0 limit; cannot set eps={eps!r}')

@@ -101,7 +101,7 @@ class ToyEnv(SlowFastEnv):
         self.action_space = spaces.Box(-5.0, 5.0, shape=(1,), dtype=np.float32)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(2,), dtype=np.float32)
 
-    def _initial_state(self, rng: np.random.Generator) -> np.ndarray:
+    def initial_state(self, rng: np.random.Generator) -> np.ndarray:
         n = self.init_range
         x = rng.uniform(-n, n)
         return np.array([x, x + rng.uniform(-0.2 * n, 0.2 * n)])
@@ -109,10 +109,10 @@ class ToyEnv(SlowFastEnv):
     #: reward weights ``(w_e, w_a)``: ``r = -(w_e (x - x_target)^2 + w_a a^2)``
     _REWARD_WEIGHTS = (1.0, 0.01)
 
-    def _reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
+    def reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         return quadratic_reward_kernel, np.array([self.x_target, *self._REWARD_WEIGHTS])
 
-    def _success_batch(self, y: np.ndarray) -> np.ndarray:
+    def success_batch(self, y: np.ndarray) -> np.ndarray:
         """``x`` within 0.1 of the reachable point nearest the target,
         ``clip(x_target, -beta, beta)``."""
         beta = self.system.params.beta

@@ -138,7 +138,7 @@ class SlowFastVectorEnv(VectorEnv):
             proto = env_cls(eps=float(eps_arr[0]), **kwargs)
         self._proto = proto
         for v in eps_arr:
-            proto._check_eps_allowed(float(v))
+            proto.check_eps_allowed(float(v))
         self.system = proto.system
         self.eps = eps_arr
         self.dt = proto.dt
@@ -163,13 +163,13 @@ class SlowFastVectorEnv(VectorEnv):
             self.Y = np.zeros((self.num_envs, n_y))
         self._Y_prev = np.zeros_like(self.Y)
         # the env's compiled batch reward runs beside the stepper, in the workers too
-        self._reward_kernel = proto._reward_kernel()
+        self._reward = proto.reward_kernel()
         self._R: np.ndarray | None = None
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         # the single env's adaptive tolerances (its rtol/atol arguments) for every env
-        self._rtol, self._atol = proto._integrator.rtol, proto._integrator.atol
+        self._rtol, self._atol = proto.tolerances
         self.set_feedback(None)
 
     # -- feedback / contexts ---------------------------------------------------------------------
@@ -226,7 +226,7 @@ class SlowFastVectorEnv(VectorEnv):
                               ("Y", "A", "CTX", "active", "OUT", "lane_ok", "fallback")),
                              (ref, batch, ("Y", "A", "CTX", "fallback", "OUT"))]
                 self._R = None
-                rk = self._reward_kernel
+                rk = self._reward
                 rk_ref = _codegen.reference(rk[0])
                 if rk_ref is not None:
                     params = self._pool.array("reward_params", rk[1].shape, whole=True)
@@ -298,7 +298,7 @@ class SlowFastVectorEnv(VectorEnv):
                 raise InvalidParameterError(
                     f"options['state'] must be finite with shape {self.Y.shape}")
             for i in range(self.num_envs):
-                self.Y[i] = self._proto._prepare_state(st[i], float(self.eps[i]))
+                self.Y[i] = self._proto.prepare_state(st[i], float(self.eps[i]))
         else:
             for i in range(self.num_envs):
                 self._reset_one(i)
@@ -312,7 +312,7 @@ class SlowFastVectorEnv(VectorEnv):
         return self.Y.astype(np.float32), info
 
     def _reset_one(self, i: int) -> None:
-        self.Y[i] = self._proto._prepare_state(self._proto._initial_state(self._rngs[i]),
+        self.Y[i] = self._proto.prepare_state(self._proto.initial_state(self._rngs[i]),
                                                float(self.eps[i]))
         self.CTX[i, ADAPT_H_LAST] = 0.0
 
@@ -376,7 +376,7 @@ class SlowFastVectorEnv(VectorEnv):
             rewards = self._R.copy()  # computed by the workers (before the restore above)
         else:
             rewards = np.empty(self.num_envs)
-            self._reward_kernel[0](self.Y, A, self._reward_kernel[1], rewards)
+            self._reward[0](self.Y, A, self._reward[1], rewards)
         self._steps += active
         terminated = nonfinite.copy()
         truncated = np.zeros(self.num_envs, dtype=bool)
@@ -451,7 +451,7 @@ class SlowFastVectorEnv(VectorEnv):
 
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
-        return self._proto._success_batch(self.Y)
+        return self._proto.success_batch(self.Y)
 
     def close_extras(self, **kwargs: Any) -> None:
         """Stop the worker processes (if any); the env keeps working in this process after."""

@@ -69,7 +69,7 @@ class RandomEps(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
             raise InvalidParameterError(f"dist must be one of {DISTRIBUTIONS}, got {dist!r}")
         low, high = float(low), float(high)
         check_eps_range(dist, low, high)
-        env.unwrapped._check_eps_allowed(low)  # e.g. the exact-QP plant admits only eps = 0
+        env.unwrapped.check_eps_allowed(low)  # e.g. the exact-QP plant admits only eps = 0
         self.low, self.high, self.dist = low, high, dist
         self._rng = np.random.default_rng()
 
