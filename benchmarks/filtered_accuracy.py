@@ -44,7 +44,7 @@ def rollout(eps: float, method: str, nominal: str, rtol: float | None,
     if rtol is not None:
         base.set_tolerances(rtol, atol)
     env.reset(seed=0, options={"state": np.zeros(6)})
-    it, p = base._integrator, base.system.p
+    it, p = base.integrator, base.system.p
     rng = np.random.default_rng(1)
     u = np.empty(2)
     xs, margins, evals = [], [], []

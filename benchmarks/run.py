@@ -77,7 +77,7 @@ def pd_actions_stepper(env: gym.Env) -> Callable[[int], None]:
     p = base.system.p
 
     def fn(i: int) -> None:
-        pd_voltage(base._integrator.x, target, 10.0, 4.0, p, out)
+        pd_voltage(base.integrator.x, target, 10.0, 4.0, p, out)
         _, _, term, trunc, _ = env.step(out)
         if term or trunc or i % 1000 == 999:
             env.reset(seed=0, options={"state": np.zeros(6)})
