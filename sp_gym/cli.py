@@ -75,17 +75,19 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 #: subcommands that are whole scripts of their own (the ``train`` extra): ``sp-gym NAME ARGS``
-#: runs ``sp_gym.training.NAME.main(ARGS)``.
-_PASSTHROUGH = {"train": "sp_gym.training.train", "evaluate": "sp_gym.training.evaluate"}
-_PASSTHROUGH_HELP = {"train": "train a nominal policy through the safety filter",
-                     "evaluate": "evaluate a trained policy over eps, filtered and unfiltered"}
+#: runs ``main(ARGS)`` of the module; name -> (module, help line).
+_PASSTHROUGH = {
+    "train": ("sp_gym.training.train", "train a nominal policy through the safety filter"),
+    "evaluate": ("sp_gym.training.evaluate",
+                 "evaluate a trained policy over eps, filtered and unfiltered"),
+}
 
 
 def _passthrough(name: str, argv: Sequence[str]) -> int:
     import importlib
 
     try:
-        module = importlib.import_module(_PASSTHROUGH[name])
+        module = importlib.import_module(_PASSTHROUGH[name][0])
         return int(module.main(list(argv)))
     except ModuleNotFoundError as err:
         if err.name and err.name.split(".")[0] in ("stable_baselines3", "torch", "yaml"):
@@ -164,9 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     rp.set_defaults(func=_reproduce)
     _add_study_parser(sub)
-    for name in _PASSTHROUGH:
+    for name, (_, summary) in _PASSTHROUGH.items():
         sub.add_parser(name, add_help=False,
-                       help=f"{_PASSTHROUGH_HELP[name]} (sp-gym {name} --help: its arguments)")
+                       help=f"{summary} (sp-gym {name} --help: its arguments)")
     return parser
 
 

@@ -58,10 +58,11 @@ class VectorCBFSafetyFilter(VectorWrapper):
         self._feedback = filter_feedback(base.system, method, self.alpha, self.eta, self.sigma,
                                          u_min=self.u_min, u_max=self.u_max)
         base.set_feedback(self._feedback)
+        self._base = base
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rew, term, trunc, info = self.env.step(actions)
-        base = _base(self.env, "VectorCBFSafetyFilter")
+        base = self._base
         st = base.feedback_stats  # feedback statistics of this step
         status = worst_status(st)
         n = base.num_envs
