@@ -10,6 +10,8 @@ decorators of :mod:`sp_gym._jit`):
 * **Key.** A kernel of module ``M`` is cached under :func:`dependency_digest` of ``M``: a digest
   of the *code* (the AST without docstrings; comments are not in it) of ``M`` and of every sp_gym
   module that ``M`` imports, transitively, plus the Python, numba, llvmlite and numpy versions.
+  The same holds for kernels in a user's own files (``cache_dir()/numba/user/<file>-<path
+  hash>/``), whose closure also follows their imports of sp_gym and of other user modules.
   Editing a docstring, a comment or a module outside that closure recompiles nothing; editing an
   imported helper recompiles exactly the modules that import it. A generated module (see
   :mod:`sp_gym._codegen`) is named after the digest of its own normalised source, which records
@@ -330,7 +332,21 @@ def _owner(py_func: Callable[..., Any]) -> tuple[str, Path] | None:
         pass
     if file.stem.startswith(GENERATED_PREFIX) and file.parent == cache_dir().resolve():
         return str(Path("generated", file.stem)), file
+    if file.suffix == ".py" and file.is_file() and _is_user_file(file):
+        # a researcher's own kernels (e.g. a system of their own): one directory per source file
+        tag = hashlib.sha256(str(file).encode()).hexdigest()[:12]
+        return str(Path("user", f"{file.stem}-{tag}")), file
     return None
+
+
+def _user_stamp(py_func: Callable[..., Any], file: Path) -> str | None:
+    """Cache key of a kernel in a user file: the dependency digest of its module (its code and
+    every sp_gym or user module it imports), ``None`` where the module cannot be resolved to
+    that file (e.g. code run by ``exec``)."""
+    modname = getattr(py_func, "__module__", None)
+    if not modname or module_file(modname) != file:
+        return None
+    return dependency_digest((modname,))
 
 
 def _disambiguator(py_func: Callable[..., Any], file: Path) -> str:
@@ -381,6 +397,11 @@ if _caching is not None:
             subpath, file = owner
             if subpath.startswith("generated"):
                 stamp = _generated_digest(file)
+            elif subpath.startswith("user"):
+                user_stamp = _user_stamp(py_func, file)
+                if user_stamp is None:
+                    return None
+                stamp = user_stamp
             else:  # the module's name from its path (``__module__`` is "__main__" under -m)
                 parts = Path(subpath).parts
                 modname = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -555,8 +576,10 @@ def install(disp: Any) -> Any:
     where the cache directory is unusable, none: compiled in memory, with one warning, never
     loaded from numba's fallback locations. ``disp.compile`` is wrapped so that the kernel's lock,
     taken on a cache miss, is released when its outermost compilation ends (also on error).
-    Kernels of other files (user code decorated with sp_gym's decorators) get numba's own cache,
-    as with ``cache=True``.
+    Kernels of a researcher's own files (decorated with sp_gym's decorators, e.g. a system of
+    their own) get the same cache under ``user/``, keyed on their module's import closure, so an
+    edit of an sp_gym helper they inline recompiles them too; only kernels whose source is not
+    a file (``exec``) keep numba's own cache, as with ``cache=True``.
     """
     if _owner(disp.py_func) is None:
         disp.enable_caching()

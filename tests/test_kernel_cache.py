@@ -291,3 +291,54 @@ def test_fastmath_edit_recompiles_the_arm_barrier(tmp_path):
     after, _ = _run(tmp_path, env)
     assert after["stats"]["barrier"][0] == 1
     assert after["values"]["barrier"] != before["values"]["barrier"]
+
+
+#: A researcher's own module (outside the package): a kernel inlining an sp_gym helper.
+LAB = '''"""Probe: a user kernel outside the package."""
+from sp_gym._jit import njit
+from sp_gym._probe_helper import helper
+
+
+@njit
+def lab_kernel(x):
+    return helper(x) * 3.0
+'''
+
+LAB_SCRIPT = '''
+import json
+import cartlab
+value = cartlab.lab_kernel(1.0)
+d = cartlab.lab_kernel
+print("RESULT " + json.dumps({"values": {"lab": value},
+                              "stats": {"lab": [sum(d._cache_misses.values()),
+                                                sum(d._cache_hits.values())]}}))
+'''
+
+
+def test_user_kernels_get_the_same_keys_and_checks(tmp_path):
+    """A kernel in a user's own file is cached by sp_gym (not numba's timestamp-keyed
+    ``__pycache__``): an edit of the sp_gym helper it inlines recompiles it (numba's own cache
+    would run the old machine code), and a corrupt entry is discarded with a warning."""
+    pkg, env = _make_copy(tmp_path)
+    lab = tmp_path / "lab"
+    lab.mkdir()
+    (lab / "cartlab.py").write_text(LAB)
+    (tmp_path / "probe.py").write_text(LAB_SCRIPT)
+    env = {**env, "PYTHONPATH": f"{env['PYTHONPATH']}{os.pathsep}{lab}"}
+    cold, _ = _run(tmp_path, env)
+    assert cold["values"]["lab"] == 6.0 and _compiled(cold) == {"lab"}
+    user_dir = Path(env["SP_GYM_CACHE_DIR"]) / "numba" / "user"
+    assert [p.name for p in user_dir.iterdir()][0].startswith("cartlab-")
+    assert not list(lab.rglob("*.nb[ic]"))  # nothing in numba's __pycache__ beside the file
+    warm, err = _run(tmp_path, env)
+    assert _compiled(warm) == set() and "compiling" not in err
+    _edit(pkg / "_probe_helper.py", "return x + 1.0", "return x + 2.0")
+    edited, _ = _run(tmp_path, env)
+    assert edited["values"]["lab"] == 9.0 and _compiled(edited) == {"lab"}
+    (entry,) = [p for p in user_dir.rglob("*.nbc") if p.stat().st_mtime
+                == max(q.stat().st_mtime for q in user_dir.rglob("*.nbc"))]
+    entry.write_bytes(entry.read_bytes()[:40])  # truncated
+    again, err = _run(tmp_path, env)
+    warnings = [s for s in err.splitlines() if "warning" in s]
+    assert len(warnings) == 1 and str(entry) in warnings[0] and "corrupt" in warnings[0], err
+    assert again["values"]["lab"] == 9.0 and _compiled(again) == {"lab"}
