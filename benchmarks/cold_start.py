@@ -71,7 +71,7 @@ def child(env_id: str, filtered: bool) -> None:
     if filtered:
         from sp_gym.wrappers import CBFSafetyFilter
 
-        if not getattr(env.unwrapped, "supports_cbf_filter", True):
+        if not env.unwrapped.supports_cbf_filter:
             print("RESULT " + json.dumps({"skipped": "this env's action is not the input"}))
             return
 

@@ -6,23 +6,13 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 
 class UsageError(Exception):
     """Bad command-line input: printed as one line (no traceback), exit status 2."""
-
-
-def check_env_id(env_id: str) -> str:
-    """``env_id`` if it is a registered sp_gym id, else a :class:`UsageError` naming the fix."""
-    from sp_gym import ENV_IDS
-
-    if env_id in ENV_IDS:
-        return env_id
-    close = [i for i in ENV_IDS if i.split("/")[-1].lower() == env_id.split("/")[-1].lower()]
-    hint = f"did you mean {close[0]!r}?" if close else f"choose one of {sorted(ENV_IDS)}"
-    raise UsageError(f"unknown env {env_id!r}; {hint}")
 
 
 def _positive_int(text: str) -> int:
@@ -41,13 +31,12 @@ def _rollout(args: argparse.Namespace) -> int:
 
     import sp_gym  # noqa: F401
     from sp_gym.envs.base import SlowFastEnv
+    from sp_gym.registry import check_env_id, check_filter
     from sp_gym.wrappers import CBFSafetyFilter, SafetyMonitor
 
-    env_id = check_env_id(args.env)
+    env_id = check_env_id(args.env).id
+    check_filter(env_id, args.filter)
     env = gym.make(env_id, eps=args.eps)
-    if args.filter != "none" and not getattr(env.unwrapped, "supports_cbf_filter", True):
-        raise UsageError(f"--filter {args.filter} does not apply to {env_id}: its fast system is "
-                         "itself the filter; use --filter none (or its optimizer='exact' mode)")
     if args.filter != "none":
         env = CBFSafetyFilter(env, method=args.filter)
     monitor = SafetyMonitor(env)
@@ -119,7 +108,8 @@ def _study(args: argparse.Namespace) -> int:
         raise
 
 
-def _add_study_parser(sub: argparse._SubParsersAction) -> None:
+def _add_study_parser(sub: Any) -> None:
+    """Add `study run` and `study report` to the subparsers `sub` (`add_subparsers()`)."""
     st = sub.add_parser("study", help="run a study (seeds x filters x eps) on Ray, or rebuild "
                                       "its report")
     ss = st.add_subparsers(dest="study_command", required=True)

@@ -227,13 +227,12 @@ def parse_eps_grid(spec: str) -> list[float]:
 
 
 def _check_env_and_filter(env_id: str, filter: str) -> None:
-    import sp_gym
+    from sp_gym.registry import check_env_id, check_filter
 
-    if env_id not in sp_gym.ENV_IDS:
-        raise InvalidParameterError(
-            f"unknown env id {env_id!r}; registered: {sorted(sp_gym.ENV_IDS)}")
+    check_env_id(env_id, None)
     if filter not in FILTERS:
         raise InvalidParameterError(f"filter must be one of {FILTERS}, got {filter!r}")
+    check_filter(env_id, filter, None)
 
 
 def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale: bool = True,
@@ -257,10 +256,6 @@ def make_env(env_id: str, eps: float | None = None, filter: str = "qp", rescale:
         dist, low, high = parse_eps_dist(eps_dist)
         env = RandomEps(env, low, high, dist)
     if filter != "none":
-        if not getattr(env.unwrapped, "supports_cbf_filter", True):
-            raise InvalidParameterError(
-                f"{env_id}'s fast system is its own filter; use filter='none' "
-                "(and optimizer='exact' for the CBF-QP baseline)")
         env = CBFSafetyFilter(env, method=filter)
     env = SafetyMonitor(env)
     if rescale:

@@ -30,17 +30,22 @@ Example::
 from __future__ import annotations
 
 import copy
+import difflib
 import importlib
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sp_gym.errors import InvalidParameterError
 
+if TYPE_CHECKING:
+    from sp_gym.envs.base import SlowFastEnv
+
 __all__ = [
     "ALGOS", "DEFAULT_HYPERPARAMS_FROM", "ENVS", "ENV_IDS", "EnvEntry", "VectorEntryPoint",
-    "default_hyperparams", "load", "register_builtins", "register_env", "unregister_env",
+    "check_env_id", "check_filter", "default_hyperparams", "load", "register_builtins",
+    "register_env", "supports_cbf_filter", "unregister_env",
 ]
 
 #: The algorithms the training tools know (``sp_gym.training``).
@@ -129,7 +134,7 @@ class EnvEntry:
         stays JSON-serialisable, ``EnvSpec.to_json``)."""
         return f"{__name__}:{_vector_name(self.id)}"
 
-    def env_class(self) -> type:
+    def env_class(self) -> type[SlowFastEnv]:
         """The env class (imported)."""
         return load(self.entry_point)
 
@@ -241,6 +246,54 @@ def unregister_env(id: str) -> None:
     registry.pop(id, None)
 
 
+def check_env_id(env_id: Any, option: str | None = "--env") -> EnvEntry:
+    """The :class:`EnvEntry` of a registered env; else the error every tool reports.
+
+    Args:
+        env_id: the id to look up.
+        option: the command-line option the id came from (``"--env"``, ``"env"`` in a study
+            file), named in the hint; ``None`` for the Python API (the hint quotes the id).
+
+    Raises:
+        InvalidParameterError: ``unknown env 'ArmMotor-v0'; did you mean --env
+            sp_gym/ArmMotor-v0? (registered: [...])``. The suggestion is the registered id with
+            the same name up to the namespace and case, else the closest by
+            :func:`difflib.get_close_matches`; without one the hint lists the ids.
+    """
+    entry = ENVS.get(env_id) if isinstance(env_id, str) else None
+    if entry is not None:
+        return entry
+    ids = sorted(ENVS)
+    name = str(env_id).rsplit("/", 1)[-1].lower()
+    close = ([i for i in ids if i.rsplit("/", 1)[-1].lower() == name]
+             or difflib.get_close_matches(str(env_id), ids, n=1, cutoff=0.6))
+    if close:
+        hint = f"did you mean {option} {close[0]}?" if option else f"did you mean {close[0]!r}?"
+    else:
+        hint = f"use one of them with {option}" if option else "use one of them"
+    raise InvalidParameterError(f"unknown env {env_id!r}; {hint} (registered: {ids})")
+
+
+def supports_cbf_filter(env_id: str) -> bool:
+    """Whether a registered env accepts :class:`sp_gym.wrappers.CBFSafetyFilter` (its class's
+    ``supports_cbf_filter``; ``sp_gym/PlantOptimizer-v0``'s fast system is itself the filter).
+    Imports the env class; compiles nothing."""
+    return bool(check_env_id(env_id, None).env_class().supports_cbf_filter)
+
+
+def check_filter(env_id: str, filter: str, option: str | None = "--filter") -> None:
+    """Raise :class:`InvalidParameterError` when ``filter`` (a method name, ``"none"`` for no
+    filter) is a CBF filter and the env does not support the filter wrapper; the message names
+    ``option`` (the command-line option or study key the filter came from) and the fix."""
+    if filter != "none" and not supports_cbf_filter(env_id):
+        where, fix = ((f"{option} {filter}", f"{option} none") if option
+                      else (f"filter {filter!r}", "filter 'none'"))
+        raise InvalidParameterError(
+            f"{where}: {env_id} does not support the CBF filter wrapper (its fast system is the "
+            f"filter); use {fix} (and the env keyword optimizer='exact' for the CBF-QP "
+            "baseline)")
+
+
 def default_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     """The training hyperparameters of ``env_id`` for ``algo`` where a file has no block.
 
@@ -250,10 +303,7 @@ def default_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     """
     if algo not in ALGOS:
         raise InvalidParameterError(f"unknown algo {algo!r}; choose one of {list(ALGOS)}")
-    entry = ENVS.get(env_id)
-    if entry is None:
-        raise InvalidParameterError(f"unknown env {env_id!r}; registered: {sorted(ENVS)}")
-    own = entry.hyperparams.get(algo)
+    own = check_env_id(env_id, None).hyperparams.get(algo)
     if own is not None:
         return copy.deepcopy(dict(own))
     from pathlib import Path

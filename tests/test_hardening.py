@@ -331,7 +331,7 @@ def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["rollout", "--env", "ArmMotor-v0"], "did you mean 'sp_gym/ArmMotor-v0'"),
+    (["rollout", "--env", "ArmMotor-v0"], "did you mean --env sp_gym/ArmMotor-v0?"),
     (["rollout", "--env", "sp_gym/Toy-v0", "--eps", "-1"], "eps must be finite and >= 0"),
     (["rollout", "--steps", "-5"], "--steps"),
     (["rollout", "--env", "sp_gym/PlantOptimizer-v0"], "--filter none"),
@@ -376,3 +376,35 @@ def test_cli_main_reports_library_errors_as_one_line(capsys) -> None:
     assert cli.main(["rollout", "--env", "sp_gym/Toy-v0", "--eps", "nan"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("sp-gym: error: eps") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("env_id, option, hint", [
+    ("ArmMotor-v0", "--env", "did you mean --env sp_gym/ArmMotor-v0?"),
+    ("sp_gym/armmotor-v0", None, "did you mean 'sp_gym/ArmMotor-v0'?"),
+    ("sp_gym/ArmMotr-v0", "env", "did you mean env sp_gym/ArmMotor-v0?"),
+    ("Pendulum-v1", "--env", "use one of them with --env"),
+])
+def test_one_env_id_check_for_every_tool(env_id, option, hint) -> None:
+    """The CLI, training, evaluation and studies all report an unknown id with
+    :func:`sp_gym.registry.check_env_id`: the id, the likely intended one, the registered ids."""
+    from sp_gym.registry import ENV_IDS, check_env_id
+
+    with pytest.raises(InvalidParameterError) as err:
+        check_env_id(env_id, option)
+    assert str(err.value).startswith(f"unknown env {env_id!r}; {hint}")
+    assert all(i in str(err.value) for i in ENV_IDS)
+    assert check_env_id("sp_gym/Toy-v0").id == "sp_gym/Toy-v0"
+
+
+def test_one_filter_check_for_every_tool() -> None:
+    from sp_gym.evaluation import make_env
+    from sp_gym.registry import check_filter, supports_cbf_filter
+
+    assert supports_cbf_filter("sp_gym/ArmMotor-v0")
+    assert not supports_cbf_filter("sp_gym/PlantOptimizer-v0")
+    check_filter("sp_gym/PlantOptimizer-v0", "none")
+    with pytest.raises(InvalidParameterError, match="--filter qp: sp_gym/PlantOptimizer-v0 .* "
+                                                    "use --filter none"):
+        check_filter("sp_gym/PlantOptimizer-v0", "qp")
+    with pytest.raises(InvalidParameterError, match="filter 'qp': .* use filter 'none'"):
+        make_env("sp_gym/PlantOptimizer-v0", filter="qp")

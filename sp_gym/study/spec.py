@@ -192,7 +192,8 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
     """Validate a study mapping (a parsed study file) and cross it into trials; ``base`` is the
     directory ``train.hyperparams_file`` is relative to."""
     from sp_gym.evaluation import FILTERS, parse_eps_grid
-    from sp_gym.training.common import ALGOS, check_filter, load_hyperparams
+    from sp_gym.registry import check_filter
+    from sp_gym.training.common import ALGOS, load_hyperparams
 
     if not isinstance(data, dict):
         raise StudyError(f"{name}: expected a mapping with keys {list(TOP_KEYS[:5])}, got "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import difflib
 import json
 import math
 import os
@@ -17,6 +16,7 @@ import yaml
 
 import sp_gym
 from sp_gym.errors import InvalidParameterError, SPGymError
+from sp_gym.registry import check_env_id
 
 ALGOS = ("ppo", "sac", "td3")
 HYPERPARAMS = Path(__file__).with_name("hyperparams")
@@ -41,43 +41,6 @@ def run_cli(prog: str, run: Callable[[Sequence[str] | None], int],
     except SPGymError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-
-
-def check_env_id(env_id: str) -> None:
-    """Raise :class:`InvalidParameterError` naming ``env_id`` and the likely intended id (e.g.
-    ``ArmMotor-v0`` -> ``sp_gym/ArmMotor-v0``) when it is not a registered sp_gym env."""
-    if env_id in sp_gym.ENV_IDS:
-        return
-    ids = sorted(sp_gym.ENV_IDS)
-    prefixed = f"sp_gym/{env_id.split('/')[-1]}"
-    if prefixed in sp_gym.ENV_IDS:
-        hint = f"did you mean --env {prefixed}?"
-    else:
-        close = difflib.get_close_matches(env_id, ids, n=1, cutoff=0.6)
-        hint = f"did you mean --env {close[0]}?" if close else "use one of them with --env"
-    raise InvalidParameterError(f"unknown env {env_id!r}; registered: {ids}; {hint}")
-
-
-def supports_filter(env_id: str) -> bool:
-    """Whether ``env_id``'s env class accepts :class:`sp_gym.wrappers.CBFSafetyFilter`
-    (``sp_gym/PlantOptimizer-v0`` does not: its fast system is the filter)."""
-    import importlib
-
-    import gymnasium as gym
-
-    module, _, name = str(gym.spec(env_id).entry_point).partition(":")
-    cls = getattr(importlib.import_module(module), name)
-    return bool(getattr(cls, "supports_cbf_filter", True))
-
-
-def check_filter(env_id: str, filter: str, flag: str = "--filter") -> None:
-    """Raise :class:`InvalidParameterError` when ``filter`` is a CBF filter and ``env_id`` does
-    not support the filter wrapper."""
-    if filter != "none" and not supports_filter(env_id):
-        raise InvalidParameterError(
-            f"{flag} {filter}: {env_id} does not support the CBF filter wrapper (its fast system "
-            "is the filter); use --filter none (and env_kwargs optimizer: exact for the CBF-QP "
-            "baseline)")
 
 
 def check_eps(eps: float) -> None:

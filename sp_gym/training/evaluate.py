@@ -22,10 +22,10 @@ from typing import Any
 
 from sp_gym.errors import InvalidParameterError
 from sp_gym.evaluation import FILTERS, make_env, parse_eps_grid, violation_rates
+from sp_gym.registry import check_filter
 from sp_gym.training.common import (
     MissingRunFileError,
     atomic_write,
-    check_filter,
     env_kwargs,
     read_config,
     run_cli,

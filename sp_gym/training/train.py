@@ -59,11 +59,11 @@ import numpy as np
 
 from sp_gym.errors import InvalidParameterError
 from sp_gym.evaluation import FILTERS, make_env
+from sp_gym.registry import check_filter
 from sp_gym.training.common import (
     ALGOS,
     NON_ALGO_KEYS,
     check_eps,
-    check_filter,
     env_kwargs,
     load_hyperparams,
     read_config,

@@ -153,7 +153,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             raise TypeError(
                 f"CBFSafetyFilter needs an sp_gym slow-fast env, got {type(base).__name__}")
         compile_subject(f"{type(base).__name__.removesuffix('Env')} + CBF filter ({method})")
-        if not getattr(base, "supports_cbf_filter", True):
+        if not base.supports_cbf_filter:
             raise TypeError(
                 f"CBFSafetyFilter: {type(base).__name__}'s action is not the physical input "
                 "(its fast system is itself the filter); use its optimizer='exact' mode for the "
