@@ -74,8 +74,14 @@ from sp_gym.integrate import (
     fast_offset_energy,
     rk4_increment,
 )
-from sp_gym.systems import arm as _arm
 from sp_gym.systems.arm import (
+    P_B,
+    P_C0,
+    P_KI,
+    P_KW,
+    P_NOBS,
+    P_R,
+    P_RADIUS,
     accel_scalars,
     barrier_value_trig,
     end_effector_trig,
@@ -93,8 +99,6 @@ LANES = 64
 #: generic stepper (``lane_params_ok`` is False for it).
 MAX_OBSTACLES = 5
 
-_KI, _B, _R, _KW, _NOBS = _arm._KI, _arm._B, _arm._R, _arm._KW, _arm._NOBS
-_C0, _RADIUS = _arm._C0, _arm._RADIUS
 N_X, N_Z, N_U = 4, 2, 2
 N_Y = N_X + N_Z
 
@@ -151,7 +155,7 @@ def _stage(x1, x2, x3, x4, z1, z2, u1, u2, p, d1, d2, inv_eps, ob, r2, act, best
     are inside the argument reduction's range. ``first`` is a constant at every call site.
     """
     s1, c1, s2, c2, s12, c12 = _angles_lanes(x1, x2)
-    b, ki, r, kw = p[_B], p[_KI], p[_R], p[_KW]
+    b, ki, r, kw = p[P_B], p[P_KI], p[P_R], p[P_KW]
     dw1, dw2, m11, m12, m22, det = accel_scalars(x3, x4, motor_torque(ki, b, z1, x3),
                                                  motor_torque(ki, b, z2, x4), s1, s2, c2, s12, p)
     if first:  # B = df/dI, frozen over the sub-step (as slow_constraints_jac)
@@ -221,10 +225,10 @@ def step_batch_hold(Y, A, CTX, active, OUT, lane_ok, fallback):
     o_d = int(CTX[first, HDR_DIAG])
     p = CTX[first, o_p:o_p + int(CTX[first, HDR_N_P])]
     d1, d2 = CTX[first, o_d], CTX[first, o_d + 1]
-    n_obs = int(p[_NOBS])
+    n_obs = int(p[P_NOBS])
     for k in range(2 * MAX_OBSTACLES):
-        ob[k] = p[_C0 + k] if k < 2 * n_obs else math.inf
-    r2 = p[_RADIUS] * p[_RADIUS]
+        ob[k] = p[P_C0 + k] if k < 2 * n_obs else math.inf
+    r2 = p[P_RADIUS] * p[P_RADIUS]
     for b0 in range(0, n, LANES):
         # -- gather ----------------------------------------------------------------------------
         nmax = 0
@@ -378,7 +382,7 @@ def lane_params_ok(CTX: np.ndarray) -> np.ndarray:
     ref = CTX[idx[0]]
     o_p, o_d = int(ref[HDR_P]), int(ref[HDR_DIAG])
     n_p = int(ref[HDR_N_P])
-    if int(ref[o_p + _NOBS]) > MAX_OBSTACLES:
+    if int(ref[o_p + P_NOBS]) > MAX_OBSTACLES:
         return np.zeros_like(ok)
     for i in idx:
         c = CTX[i]

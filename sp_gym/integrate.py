@@ -477,6 +477,11 @@ class Integrator:
             del self._slots[next(iter(self._slots))]
         self.feedback, self._step, self.layout, self.ctx, self.out, self.stats, self.u = slot
 
+    @property
+    def stepper(self) -> Callable[..., Any]:
+        """The compiled step of the installed feedback law (:func:`get_stepper`'s first)."""
+        return self._step
+
     def set_tolerances(self, rtol: float, atol: float) -> None:
         """Change the adaptive sub-stepping's tolerances; every law's context is rebuilt."""
         self.rtol, self.atol = float(rtol), float(atol)

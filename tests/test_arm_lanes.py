@@ -20,7 +20,7 @@ from sp_gym._fastmath import sincos, sincos_lanes
 from sp_gym._jit import HAVE_NUMBA, njit
 from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.integrate import HDR_EPS, HDR_P, OUT_FINITE
-from sp_gym.systems.arm import _C0, _NOBS, ArmParams
+from sp_gym.systems.arm import P_C0, P_NOBS, ArmParams
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="the lane-parallel stepper is compiled")
 
@@ -70,13 +70,13 @@ def _both_paths(venv, Y, A, active, lane_ok=None):
     """(Y, OUT) after one step of the generic stepper and of lanes + generic on the fallback."""
     ctx1, ctx2 = venv.CTX.copy(), venv.CTX.copy()
     y1, y2 = Y.copy(), Y.copy()
-    o1, o2 = np.zeros_like(venv._out), np.zeros_like(venv._out)
-    venv._step_batch(y1, A, ctx1, active, o1)
+    o1, o2 = np.zeros_like(venv.output), np.zeros_like(venv.output)
+    venv.stepper(y1, A, ctx1, active, o1)
     ok = lane_params_ok(ctx2) if lane_ok is None else lane_ok
     fallback = np.zeros(len(Y), dtype=bool)
     step_batch_hold(y2, A, ctx2, active, o2, ok, fallback)
     lanes_only = (y2.copy(), o2.copy())
-    venv._step_batch(y2, A, ctx2, fallback, o2)
+    venv.stepper(y2, A, ctx2, fallback, o2)
     return (y1, o1), (y2, o2), fallback, lanes_only
 
 
@@ -150,14 +150,14 @@ def test_lane_params_ok_excludes_reduced_model_and_other_parameters():
 def test_more_obstacles_than_the_fast_path_handles_use_the_generic_stepper():
     centres = tuple((2.0 + 0.1 * k, 1.0) for k in range(MAX_OBSTACLES + 1))
     venv = make_vec(3, eps=1e-3, params=ArmParams(obstacle_centres=centres))
-    assert int(venv.unwrapped.system.p[_NOBS]) == MAX_OBSTACLES + 1
-    assert venv.unwrapped._lanes is not None
-    assert not venv.unwrapped._lanes[1].any()
+    assert int(venv.unwrapped.system.p[P_NOBS]) == MAX_OBSTACLES + 1
+    assert venv.unwrapped.lane_envs is not None
+    assert not venv.unwrapped.lane_envs.any()
     # fewer obstacles: the fast path pads the centres with +inf, which never attain the minimum
     n = LANES + 1
     venv, Y, A = _batch_inputs(n, np.full(n, 1e-3), seed=3,
                                params=ArmParams(obstacle_centres=((1.2, -1.0), (0.0, 2.0))))
-    assert venv.system.p[_C0:].shape[0] == 4 and venv._lanes[1].all()
+    assert venv.system.p[P_C0:].shape[0] == 4 and venv.lane_envs.all()
     (y1, o1), (y2, o2), fallback, _ = _both_paths(venv, Y, A, np.ones(n, bool))
     assert not fallback.any()
     np.testing.assert_array_equal(y1, y2)
@@ -172,9 +172,9 @@ def test_vector_env_rollouts_are_identical_with_and_without_lanes(workers):
     kw = {"eps": eps, "max_episode_steps": 15}
     fast, slow = make_vec(n, True, workers=workers, **kw), make_vec(n, False, **kw)
     try:
-        assert fast.unwrapped._lanes is not None and slow.unwrapped._lanes is None
+        assert fast.unwrapped.lane_envs is not None and slow.unwrapped.lane_envs is None
         if workers == 2:
-            assert fast.unwrapped._pool_bound
+            assert fast.unwrapped.steps_in_workers
         rng = np.random.default_rng(11)
         o1, _ = fast.reset(seed=5)
         o2, _ = slow.reset(seed=5)
@@ -197,13 +197,13 @@ def test_a_feedback_law_turns_the_fast_path_off():
     from sp_gym.wrappers import VectorCBFSafetyFilter
 
     venv = make_vec(4, eps=1e-3)
-    assert venv.unwrapped._lanes is not None
+    assert venv.unwrapped.lane_envs is not None
     VectorCBFSafetyFilter(venv, method="qp")
-    assert venv.unwrapped._lanes is None
+    assert venv.unwrapped.lane_envs is None
     venv.unwrapped.set_feedback(None)
-    assert venv.unwrapped._lanes is not None
+    assert venv.unwrapped.lane_envs is not None
 
 
 def test_module_constants_match_the_arm():
     assert _arm_lanes.N_X == 4 and _arm_lanes.N_Z == 2 and _arm_lanes.N_U == 2
-    assert int(ArmParams().pack()[_NOBS]) <= MAX_OBSTACLES
+    assert int(ArmParams().pack()[P_NOBS]) <= MAX_OBSTACLES

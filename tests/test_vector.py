@@ -127,8 +127,8 @@ def test_one_batched_call_of_the_single_envs_stepper():
     single = gym.make(ARM)
     step_ctx, step_batch = get_stepper(venv.unwrapped.system, HOLD)
     assert step_batch is not None
-    assert venv._step_batch is step_batch
-    assert single.unwrapped.integrator._step is step_ctx
+    assert venv.stepper is step_batch
+    assert single.unwrapped.integrator.stepper is step_ctx
     # both entry points come from the same generated module (one copy of the physics)
     assert step_batch.py_func.__module__ == step_ctx.py_func.__module__
     calls = []
@@ -159,7 +159,7 @@ def test_one_batched_call_of_the_single_envs_stepper():
     calls.clear()
     venv.use_lanes = False  # the generic stepper alone
     venv.set_feedback(None)
-    assert venv._lanes is None and venv._step_batch is step_batch
+    assert venv.lane_envs is None and venv.stepper is step_batch
     venv._step_batch = counting
     for A in random_actions(venv.single_action_space, 4, 3, seed=2):
         venv.step(A)
@@ -627,8 +627,8 @@ def test_workers_give_identical_results_with_filter_monitor_and_autoreset():
     two = VectorSafetyMonitor(VectorCBFSafetyFilter(make_vec(ARM, 5, workers=2, **kw),
                                                     method="qp"))
     try:
-        assert two.unwrapped.workers == 2 and two.unwrapped._pool_bound
-        assert two.unwrapped._R is not None  # the rewards too are computed in the workers
+        assert two.unwrapped.workers == 2 and two.unwrapped.steps_in_workers
+        assert two.unwrapped.rewards_in_workers  # the rewards too are computed in the workers
         obs1, inf1 = _rollout(one, actions, seed=4)
         obs2, inf2 = _rollout(two, actions, seed=4)
         np.testing.assert_array_equal(obs1, obs2)
@@ -644,18 +644,18 @@ def test_workers_give_identical_results_with_filter_monitor_and_autoreset():
     finally:
         two.close()
     # closing stops the workers; the env keeps working in this process
-    assert two.unwrapped._pool is None
+    assert two.unwrapped.pool is None
     two.reset(seed=4)
     two.step(actions[0])
 
 
 def test_workers_split_the_batch_and_close_frees_shared_memory():
     venv = make_vec(TOY, 7, workers=3)
-    pool = venv.unwrapped._pool
+    pool = venv.unwrapped.pool
     assert [hi - lo for lo, hi in pool._slices] == [2, 3, 2]
-    names = [shm.name for shm in pool._live_blocks]
-    procs = list(pool._procs)
-    assert venv.unwrapped._R is not None  # the toy's rewards are computed in the workers
+    names = list(pool.shared_memory_names)
+    procs = list(pool.processes)
+    assert venv.unwrapped.rewards_in_workers  # the toy's rewards are computed in the workers
     venv.reset(seed=0)
     one = make_vec(TOY, 7)
     one.reset(seed=0)
@@ -694,9 +694,9 @@ def test_output_rows_are_the_steppers_output_blocks():
     venv.reset(seed=0)
     venv.step(np.array([[5.0, -3.0], [0.0, 1.0], [-2.0, 2.0]]))
     o = int(venv.CTX[0, 9])  # the layout's output offset
-    block = venv.CTX[:, o:o + venv._out.shape[1]]
-    np.testing.assert_array_equal(venv._out, block)
-    assert venv._out.flags.c_contiguous
+    block = venv.CTX[:, o:o + venv.output.shape[1]]
+    np.testing.assert_array_equal(venv.output, block)
+    assert venv.output.flags.c_contiguous
 
 
 @pytest.mark.parametrize("workers", [0, -2, 1.5, True])
@@ -713,7 +713,7 @@ def test_more_workers_than_envs():
 def test_a_dead_worker_raises_a_clear_error():
     venv = make_vec(TOY, 4, workers=2)
     venv.reset(seed=0)
-    proc = venv.unwrapped._pool._procs[-1]
+    proc = venv.unwrapped.pool.processes[-1]
     proc.kill()
     proc.wait()
     with pytest.raises(RuntimeError, match="worker .* died"):
@@ -765,7 +765,7 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
     actions = random_actions(make_vec(ARM, 8).single_action_space, 8, 8, seed=6)
     ref = _rollout(make_vec(ARM, 8, eps=eps), actions, seed=1)[0]
     venv = make_vec(ARM, 8, workers=2, eps=eps)
-    pool = venv.unwrapped._pool
+    pool = venv.unwrapped.pool
     try:
         # the split is proportional to each process's speed, at least one env each
         assert pool._split([1.0, 1.0]) == [(0, 4), (4, 8)]
@@ -802,21 +802,24 @@ def test_worker_split_follows_the_measured_speed_and_results_do_not_depend_on_it
     (PLANT, {"x_target": 1.3}, 0.1),  # its weights are 0.01 and 0.001
 ])
 def test_batch_reward_kernel_equals_the_single_env_reward_bit_for_bit(env_id, kwargs, spread):
-    """Every env has a compiled reward kernel (so the workers compute the rewards), equal to
-    its scalar ``_reward`` bit for bit."""
+    """Every env has a compiled batch reward kernel (so the workers compute the rewards): on
+    a batch it gives, row by row and bit for bit, the reward the single env's ``step`` returns
+    from the same state under the same action."""
     env = gym.make(env_id, eps=1e-3, **kwargs).unwrapped
-    assert env.reward_kernel() is not None
+    kernel, params = env.reward_kernel()
     rng = np.random.default_rng(8)
     n_y = env.integrator.y.shape[0]
     n_u = env.action_space.shape[0]
-    Y = rng.normal(0.0, 3.0, (64, n_y))
-    Y[:, 0] = rng.uniform(-1, 4, 64)
+    starts = rng.normal(0.0, 0.3, (64, n_y)) + env.reset(seed=0)[0]
     A = rng.uniform(-1, 1, (64, n_u)) * env.action_space.high
-    batch = env._reward_batch(Y, A)
-    single = []
-    for y, a in zip(Y, A):
-        env.integrator.y[:] = y
-        single.append(env._reward(a))
+    single, after = [], []
+    for y, a in zip(starts, A):
+        env.reset(options={"state": y})
+        _, reward, *_ = env.step(a)
+        single.append(reward)
+        after.append(env.integrator.y.copy())
+    batch = np.empty(64)
+    kernel(np.array(after), A, np.asarray(params, np.float64), batch)
     np.testing.assert_array_equal(batch, single)
     assert np.ptp(batch) > spread  # not constant
 
@@ -826,7 +829,7 @@ def test_vector_env_takes_the_single_envs_tolerances():
     kw = {"eps": np.array([0.01, 0.002]), "rtol": 1e-9, "atol": 1e-11}
     venv = VectorCBFSafetyFilter(make_vec(ARM, 2, **kw), method="qp")
     base = venv.unwrapped
-    assert (base._rtol, base._atol) == (1e-9, 1e-11)
+    assert base.tolerances == (1e-9, 1e-11)
     np.testing.assert_array_equal(base.CTX[:, HDR_RTOL:HDR_ATOL + 1], [[1e-9, 1e-11]] * 2)
     actions = random_actions(venv.single_action_space, 8, 2, seed=2)
     venv.reset(seed=0)

@@ -93,7 +93,7 @@ def _stopped(pid: int) -> Iterator[None]:
 
 
 def _worker_pid(venv: Any) -> int:
-    return venv.unwrapped._pool._procs[-1].pid
+    return venv.unwrapped.pool.processes[-1].pid
 
 
 def _actions(venv: Any, seed: int = 3) -> np.ndarray:
@@ -126,7 +126,7 @@ def _warm(venv: Any) -> None:
     """A few steps, so that the workers are in their steady polling state, under the default
     timeout (a worker's first step loads its kernels from the cache: up to seconds on a busy
     machine, longer than the short timeouts of these tests)."""
-    pool = venv.unwrapped._pool
+    pool = venv.unwrapped.pool
     timeout = pool.__dict__.get("timeout")
     pool.timeout = 60.0
     try:
@@ -139,7 +139,7 @@ def _warm(venv: Any) -> None:
 
 def _recover(venv: Any, env_id: str, **kwargs: Any) -> None:
     """:func:`assert_matches_one_process` under the default timeout (see :func:`_warm`)."""
-    venv.unwrapped._pool.timeout = 60.0
+    venv.unwrapped.pool.timeout = 60.0
     assert_matches_one_process(venv, env_id, **kwargs)
 
 
@@ -187,7 +187,7 @@ def test_stale_replies_are_discarded_by_their_sequence_number():
     # two exchanges cut short in a row (the second one in the reset's own wait): the late
     # replies of both are skipped, and the next exchange reads its own
     venv = make_vec(TOY, N, workers=2, **TOY_KW)
-    pool = venv.unwrapped._pool
+    pool = venv.unwrapped.pool
     pid = _worker_pid(venv)
     try:
         _warm(venv)
@@ -209,7 +209,7 @@ def test_an_interrupt_in_this_processs_own_slice_is_raised_at_once():
     # the parent's slice (its first kernel) is interrupted while the worker is stopped: the
     # interrupt must come through now, not after waiting for the worker's reply
     venv = make_vec(ARM, N, workers=2, **KW)
-    pool = venv.unwrapped._pool
+    pool = venv.unwrapped.pool
     local = pool._local
 
     def interrupted(*arrays: np.ndarray) -> None:
@@ -237,7 +237,7 @@ def test_a_stopped_worker_times_out_with_a_clear_error_then_reset_recovers(monke
     venv = make_vec(ARM, N, workers=2, **KW)
     pid = _worker_pid(venv)
     try:
-        assert venv.unwrapped._pool.timeout == 0.5
+        assert venv.unwrapped.pool.timeout == 0.5
         _warm(venv)
         with _stopped(pid):
             t0 = time.monotonic()
@@ -263,7 +263,7 @@ def test_worker_timeout_argument():
     venv = make_vec(TOY, N, workers=2, worker_timeout=0.4, **TOY_KW)
     pid = _worker_pid(venv)
     try:
-        assert venv.unwrapped._pool.timeout == 0.4
+        assert venv.unwrapped.pool.timeout == 0.4
         _warm(venv)
         with _stopped(pid), _guard(20.0), pytest.raises(WorkerTimeoutError, match="0.4 s"):
             venv.step(np.zeros((N, 1)))
@@ -272,7 +272,7 @@ def test_worker_timeout_argument():
         venv.close()
     forever = make_vec(TOY, 2, workers=2, worker_timeout=math.inf)
     try:
-        assert forever.unwrapped._pool.timeout == math.inf
+        assert forever.unwrapped.pool.timeout == math.inf
         forever.reset(seed=0)
         forever.step(np.zeros((2, 1)))  # an unlimited wait works as before
     finally:
@@ -292,7 +292,7 @@ def test_bad_worker_timeout_is_a_clear_error(monkeypatch, value):
 
 def test_a_worker_dying_mid_step_is_a_clear_error_not_a_hang():
     venv = make_vec(TOY, N, workers=2, **TOY_KW)
-    proc = venv.unwrapped._pool._procs[-1]
+    proc = venv.unwrapped.pool.processes[-1]
     try:
         _warm(venv)
         os.kill(proc.pid, signal.SIGSTOP)  # so that it dies while the parent waits for it
@@ -324,8 +324,8 @@ class _RecvInterrupted:
 
 def test_an_interrupt_inside_the_read_of_a_reply_stops_the_workers_with_a_clear_error():
     venv = make_vec(TOY, N, workers=2, **TOY_KW)
-    pool = venv.unwrapped._pool
-    procs = list(pool._procs)
+    pool = venv.unwrapped.pool
+    procs = list(pool.processes)
     try:
         _warm(venv)
         conn = pool._conns[0]
@@ -346,14 +346,14 @@ def test_an_interrupt_inside_the_read_of_a_reply_stops_the_workers_with_a_clear_
 # -- item 7: copying a pooled env --------------------------------------------------------------
 
 def _shm_names(venv: Any) -> list[str]:
-    return [shm.name.lstrip("/") for shm in venv.unwrapped._pool._live_blocks]
+    return [name.lstrip("/") for name in venv.unwrapped.pool.shared_memory_names]
 
 
 @pytest.mark.parametrize("how", [copy.deepcopy, copy.copy, pickle.dumps])
 def test_copying_a_pooled_env_is_refused_and_leaves_it_intact(how):
     venv = make_vec(ARM, N, workers=2, **KW)
-    pool = venv.unwrapped._pool
-    procs = list(pool._procs)
+    pool = venv.unwrapped.pool
+    procs = list(pool.processes)
     names = _shm_names(venv)
     try:
         assert set(names) <= set(os.listdir("/dev/shm"))

@@ -118,7 +118,7 @@ def test_stage_rate_installs_the_filter_as_inner_feedback(env_id: str, method: s
     env = CBFSafetyFilter(gym.make(env_id, eps=0.02), method=method, rate="stage")
     base = env.unwrapped
     assert base.feedback is HOLD  # installed only for the duration of the wrapper's step
-    assert method in env._feedback.name
+    assert method in env.feedback.name
     env.reset(seed=1)
     flt = reference_filter(env, method)
     rng = np.random.default_rng(0)

@@ -424,6 +424,17 @@ class ProcessBatchStepper:
                        for _, fn, ks in calls]
 
     @property
+    def processes(self) -> tuple[subprocess.Popen[bytes], ...]:
+        """The worker processes (``k - 1`` of them; this process steps the first slice)."""
+        return tuple(self._procs)
+
+    @property
+    def shared_memory_names(self) -> tuple[str, ...]:
+        """The names of the shared-memory blocks this stepper made and has not yet released
+        (all are released by :meth:`close`)."""
+        return tuple(shm.name for shm in self._live_blocks)
+
+    @property
     def slices(self) -> list[tuple[int, int]]:
         """The ``(lo, hi)`` env ranges of the next step: this process's first, then each
         worker's."""

@@ -29,28 +29,21 @@ import gymnasium as gym
 import numpy as np
 
 from sp_gym._jit import compile_subject, njit
+from sp_gym.envs.info import INFO_KEYS, InfoBuilder, state_safety
 from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 from sp_gym.integrate import (
     DEFAULT_ATOL,
     DEFAULT_RTOL,
     HOLD,
-    OUT_ARGMIN,
-    OUT_H,
-    OUT_MARGIN,
-    OUT_V,
     Feedback,
     Integrator,
 )
 from sp_gym.systems.base import SlowFastSystem, check_eps, check_finite_positive
 
+__all__ = ["INFO_KEYS", "MAX_SUBSTEPS", "SlowFastEnv", "quadratic_reward_kernel", "state_safety"]
+
 #: States beyond this magnitude cannot be observed in float32; they end the episode like NaN.
 _OBS_LIMIT = float(np.finfo(np.float32).max)
-
-#: The ``info`` keys every env step reports (stable; wrappers add prefixed keys beside them).
-INFO_KEYS: tuple[str, ...] = (
-    "eps", "min_margin", "min_margin_constraint", "cost", "h", "V", "u", "nonfinite",
-)
-
 
 @njit
 def quadratic_reward_kernel(y, a, prm, out):
@@ -62,16 +55,6 @@ def quadratic_reward_kernel(y, a, prm, out):
     for i in range(y.shape[0]):
         e = y[i, 0] - target
         out[i] = -(w_e * e * e + w_a * a[i, 0] * a[i, 0])
-
-
-def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, float]:
-    """``(min_j hbar_j(x), argmin j, h(x))`` at one state (the reset ``info``)."""
-    margins = np.empty(system.n_constraints)
-    values = system.kernels.constraint_values
-    assert values is not None, "completed kernels always have constraint_values"
-    values(x, system.p, margins)
-    j = int(np.argmin(margins))
-    return float(margins[j]), j, system.barrier(x)[0]
 
 
 #: The largest ``substeps`` accepted: 10 000 ETDRK4 sub-steps per control period is already
@@ -134,7 +117,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self.eps = check_eps(eps)
         self.dt = check_finite_positive("dt", dt)
         self.substeps = check_substeps(substeps)
-        self.violation_tol = check_finite_positive("violation_tol", violation_tol, allow_zero=True)
+        #: Builds this env's ``info`` (:mod:`sp_gym.envs.info`; the vector env shares it).
+        self.info_builder = InfoBuilder(
+            system, check_finite_positive("violation_tol", violation_tol, allow_zero=True))
         rtol = check_finite_positive("rtol", rtol, allow_zero=True)
         atol = check_finite_positive("atol", atol)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -161,6 +146,12 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._reward_call: tuple[Callable[..., None], np.ndarray, np.ndarray] | None = None
 
     # -- public attributes ---------------------------------------------------------------------
+    @property
+    def violation_tol(self) -> float:
+        """A state violates where :math:`\\min_j \\bar h_j < -` ``violation_tol`` (read-only:
+        set it with the constructor argument)."""
+        return self.info_builder.violation_tol
+
     @property
     def constraint_names(self) -> tuple[str, ...]:
         """Names of the constraints :math:`\\bar h_j`, indexed by
@@ -289,7 +280,7 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self._integrator.y[:] = self.prepare_state(y, self.eps)
         self._integrator.reset_adaptation()
         self._reward_call = None  # reward parameters are read again at the next step
-        info = self._reset_info()
+        info = self.info_builder.reset(self.eps, self._integrator.x)
         return self._observation(), info
 
     def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -300,26 +291,12 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self.n_steps_taken += 1
         u = a if self._action_filter is None else self._action_filter(it.x, a)
         finite = it.step(u)  # False also beyond float32's range (see the stepper)
-        out = it.out
         if not finite:
             it.y[:] = self._y_prev
-            info = {
-                "eps": self.eps, "min_margin": -math.inf, "min_margin_constraint": -1,
-                "cost": 1.0, "h": math.nan, "V": math.nan, "u": it.u.copy(), "nonfinite": True,
-            }
+            info = self.info_builder.nonfinite_step(self.eps, it.u)
             self._last_info = info
             return self._observation(), 0.0, True, False, info
-        margin = float(out[OUT_MARGIN])
-        info = {
-            "eps": self.eps,
-            "min_margin": margin,
-            "min_margin_constraint": int(out[OUT_ARGMIN]),
-            "cost": 1.0 if margin < -self.violation_tol else 0.0,
-            "h": float(out[OUT_H]),
-            "V": float(out[OUT_V]),
-            "u": it.u.copy(),
-            "nonfinite": False,
-        }
+        info = self.info_builder.step(self.eps, it.out)
         self._last_info = info
         reward = self._reward(a)
         if self.render_mode == "human":
@@ -377,11 +354,6 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         return a
 
-    def _reset_info(self) -> dict[str, Any]:
-        margin, j, h = state_safety(self.system, self._integrator.x)
-        return {"eps": self.eps, "min_margin": margin, "min_margin_constraint": j,
-                "cost": 1.0 if margin < -self.violation_tol else 0.0, "h": h}
-
     def prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         """Hook: adjust a reset state (e.g. the reduced model making ``z`` algebraic)."""
         return y
@@ -403,15 +375,6 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
                                         np.empty(1))
         call[0](self._integrator.y.reshape(1, -1), a.reshape(1, -1), call[1], call[2])
         return float(call[2][0])
-
-    def _reward_batch(self, y: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """The rewards of a batch ``(N, n_x + n_z)`` of states and ``(N, n_u)`` of actions (by
-        :meth:`reward_kernel`)."""
-        kernel, params = self.reward_kernel()
-        out = np.empty(y.shape[0])
-        kernel(np.ascontiguousarray(y, dtype=np.float64), np.ascontiguousarray(a, dtype=np.float64),
-               np.ascontiguousarray(params, np.float64), out)
-        return out
 
     # -- to implement ----------------------------------------------------------------------------
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:

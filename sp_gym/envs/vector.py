@@ -37,7 +37,8 @@ from gymnasium.vector.utils import batch_space
 from sp_gym import _codegen
 from sp_gym._jit import is_compiled
 from sp_gym.envs._parallel import ProcessBatchStepper, check_timeout
-from sp_gym.envs.base import INFO_KEYS, SlowFastEnv, state_safety
+from sp_gym.envs.base import SlowFastEnv
+from sp_gym.envs.info import INFO_KEYS, RESET_INFO_KEYS
 from sp_gym.errors import (
     InvalidActionError,
     InvalidParameterError,
@@ -49,13 +50,9 @@ from sp_gym.integrate import (
     ADAPT_H_LAST,
     HOLD,
     N_STATS,
-    OUT_ARGMIN,
     OUT_FINITE,
-    OUT_H,
-    OUT_MARGIN,
     OUT_STATS,
     OUT_U,
-    OUT_V,
     Feedback,
     Layout,
     get_stepper,
@@ -262,6 +259,50 @@ class SlowFastVectorEnv(VectorEnv):
         return self._proto
 
     @property
+    def pool(self) -> ProcessBatchStepper | None:
+        """The worker processes' stepper with ``workers > 1`` (until :meth:`close`), else
+        ``None``."""
+        return self._pool
+
+    @property
+    def steps_in_workers(self) -> bool:
+        """Whether :meth:`step` runs in the worker processes (``workers > 1`` and the installed
+        feedback's stepper importable by them, see :meth:`set_feedback`)."""
+        return self._pool_bound
+
+    @property
+    def rewards_in_workers(self) -> bool:
+        """Whether the workers also compute the rewards (the env's reward kernel is
+        importable by them)."""
+        return self._pool_bound and self._R is not None
+
+    @property
+    def stepper(self) -> Any:
+        """The compiled generic batch stepper of the installed feedback law."""
+        return self._step_batch
+
+    @property
+    def lane_envs(self) -> np.ndarray | None:
+        """With the lane-parallel stepper in use (:attr:`use_lanes`, held inputs, a system that
+        has one): the mask of the envs it steps (a copy; the generic stepper takes the others);
+        else ``None``."""
+        return None if self._lanes is None else self._lanes[1].copy()
+
+    @property
+    def output(self) -> np.ndarray:
+        """``(num_envs, n_out)`` output rows of the last step (``sp_gym.integrate.OUT_*``), a
+        read-only view of what the stepper wrote."""
+        view = self._out.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def tolerances(self) -> tuple[float, float]:
+        """``(rtol, atol)`` of the adaptive sub-steps under a feedback law (the single env's
+        arguments; :meth:`set_tolerances`)."""
+        return self._rtol, self._atol
+
+    @property
     def feedback_stats(self) -> np.ndarray:
         """``(num_envs, N_STATS)`` statistics of the feedback law over the last step."""
         return self._out[:, OUT_STATS:OUT_STATS + N_STATS].copy()
@@ -307,7 +348,7 @@ class SlowFastVectorEnv(VectorEnv):
         self._prev_done[:] = False
         self._needs_reset = None
         info = self._reset_info(np.ones(self.num_envs, dtype=bool))
-        for k in list(info):
+        for k in RESET_INFO_KEYS:
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
         return self.Y.astype(np.float32), info
 
@@ -317,14 +358,7 @@ class SlowFastVectorEnv(VectorEnv):
         self.CTX[i, ADAPT_H_LAST] = 0.0
 
     def _reset_info(self, mask: np.ndarray) -> dict[str, Any]:
-        margins = np.full(self.num_envs, np.inf)
-        which = np.full(self.num_envs, -1, dtype=np.int64)
-        hs = np.full(self.num_envs, np.nan)
-        for i in np.flatnonzero(mask):
-            margins[i], which[i], hs[i] = state_safety(self.system, self.Y[i, : self.system.n_x])
-        cost = (margins < -self._proto.violation_tol).astype(np.float64)
-        return {"eps": self.eps.copy(), "min_margin": margins, "min_margin_constraint": which,
-                "cost": cost, "h": hs}
+        return self._proto.info_builder.reset_batch(self.eps, self.Y[:, : self.system.n_x], mask)
 
     def step(self, actions: Any
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
@@ -365,13 +399,9 @@ class SlowFastVectorEnv(VectorEnv):
                 self._step_batch(self.Y, A, self.CTX, fallback, self._out)
         else:
             self._step_batch(self.Y, A, self.CTX, active, self._out)
-        # the info arrays below are columns of this fresh copy
-        out = self._out.copy()
-        finite = out[:, OUT_FINITE] > 0.5
-        nonfinite = active & ~finite
+        nonfinite = active & (self._out[:, OUT_FINITE] <= 0.5)
         if nonfinite.any():
             self.Y[nonfinite] = self._Y_prev[nonfinite]
-        margin = out[:, OUT_MARGIN]
         if self._pool_bound and self._R is not None:
             rewards = self._R.copy()  # computed by the workers (before the restore above)
         else:
@@ -382,24 +412,9 @@ class SlowFastVectorEnv(VectorEnv):
         truncated = np.zeros(self.num_envs, dtype=bool)
         if self.max_episode_steps is not None:  # as TimeLimit: also when terminated
             truncated = active & (self._steps >= self.max_episode_steps)
-        cost = (margin < -self._proto.violation_tol).astype(np.float64)
-        info: dict[str, Any] = {
-            "eps": self.eps.copy(),
-            "min_margin": margin,
-            "min_margin_constraint": out[:, OUT_ARGMIN].astype(np.int64),
-            "cost": cost,
-            "h": out[:, OUT_H],
-            "V": out[:, OUT_V],
-            "u": out[:, OUT_U:],
-            "nonfinite": nonfinite,
-        }
-        if nonfinite.any():  # as the single env: the last finite state, no barrier values
-            cost[nonfinite] = 1.0
-            margin[nonfinite] = -math.inf
-            rewards[nonfinite] = 0.0
-            info["min_margin_constraint"][nonfinite] = -1
-            info["h"][nonfinite] = np.nan
-            info["V"][nonfinite] = np.nan
+        # as the single env: a non-finite step keeps the last finite state, reward 0
+        info = self._proto.info_builder.step_batch(self.eps, self._out, nonfinite)
+        rewards[nonfinite] = 0.0
         if resetting.any():
             for i in np.flatnonzero(resetting):
                 self._reset_one(int(i))
@@ -408,7 +423,7 @@ class SlowFastVectorEnv(VectorEnv):
             rewards[resetting] = 0.0
             for k in ("min_margin", "min_margin_constraint", "h"):
                 info[k][resetting] = rinfo[k][resetting]
-            cost[resetting] = 0.0
+            info["cost"][resetting] = 0.0
             info["V"][resetting] = np.nan
         for k in INFO_KEYS:
             info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)

@@ -59,9 +59,10 @@ _OBSTACLES: tuple[tuple[float, float], ...] = (
     (1.1, -1.7), (2.2, 0.0), (1.9, 0.6), (1.3, 1.7), (-0.4, 2.1),
 )
 
-# Indices into the packed parameter vector.
-_M, _L, _LC, _J, _G, _B, _R, _KI, _KW = 0, 1, 2, 3, 4, 5, 6, 7, 8
-_QMIN1, _QMIN2, _QMAX1, _QMAX2, _GAMMA, _RHO, _RADIUS, _NOBS, _C0 = (
+#: Slots of the packed parameter vector ``p`` (:meth:`ArmParams.pack`), shared with the
+#: lane-parallel stepper (:mod:`sp_gym._arm_lanes`).
+P_M, P_L, P_LC, P_J, P_G, P_B, P_R, P_KI, P_KW = 0, 1, 2, 3, 4, 5, 6, 7, 8
+P_QMIN1, P_QMIN2, P_QMAX1, P_QMAX2, P_GAMMA, P_RHO, P_RADIUS, P_NOBS, P_C0 = (
     9, 10, 11, 12, 13, 14, 15, 16, 17,
 )
 
@@ -141,7 +142,7 @@ def angles(q1, q2):
 
 @njit_inline
 def _mass(c2, p):
-    m, l, lc, J = p[_M], p[_L], p[_LC], p[_J]
+    m, l, lc, J = p[P_M], p[P_L], p[P_LC], p[P_J]
     m22 = J + m * lc * lc
     m12 = m22 + m * l * lc * c2
     m11 = 2.0 * J + m * (2.0 * lc * lc + l * l + 2.0 * l * lc * c2)
@@ -150,7 +151,7 @@ def _mass(c2, p):
 
 @njit_inline
 def _gravity(s1, s12, p):
-    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
+    m, l, lc, g = p[P_M], p[P_L], p[P_LC], p[P_G]
     return m * g * ((lc + l) * s1 + lc * s12), m * g * lc * s12
 
 
@@ -176,7 +177,7 @@ def accel_scalars(w1, w2, tau1, tau2, s1, s2, c2, s12, p):
     stepper (:mod:`sp_gym._arm_lanes`) both call it.
     """
     m11, m12, m22 = _mass(c2, p)
-    hc = -p[_M] * p[_L] * p[_LC] * s2
+    hc = -p[P_M] * p[P_L] * p[P_LC] * s2
     g1, g2 = _gravity(s1, s12, p)
     r1 = tau1 - hc * (2.0 * w1 * w2 + w2 * w2) - g1
     r2 = tau2 + hc * w1 * w1 - g2
@@ -240,20 +241,20 @@ def input_gain(k, m11, m12, m22):
 
 @njit
 def slow(x, z, u, p, out):
-    b, ki = p[_B], p[_KI]
+    b, ki = p[P_B], p[P_KI]
     _accel(x, motor_torque(ki, b, z[0], x[2]), motor_torque(ki, b, z[1], x[3]), p, out)
 
 
 @njit
 def fast(z, x, u, p, out):
-    r, kw = p[_R], p[_KW]
+    r, kw = p[P_R], p[P_KW]
     out[0] = motor_voltage_balance(u[0], z[0], x[2], r, kw)
     out[1] = motor_voltage_balance(u[1], z[1], x[3], r, kw)
 
 
 @njit
 def z_eq(x, u, p, out):
-    r, kw = p[_R], p[_KW]
+    r, kw = p[P_R], p[P_KW]
     out[0] = motor_current_eq(u[0], x[2], r, kw)
     out[1] = motor_current_eq(u[1], x[3], r, kw)
 
@@ -272,15 +273,15 @@ def _input_block(k, m11, m12, m22, out):
 @njit
 def slow_jac_z(x, p, B):
     m11, m12, m22 = mass_matrix(x[1], p)
-    _input_block(p[_KI] / (m11 * m22 - m12 * m12), m11, m12, m22, B)
+    _input_block(p[P_KI] / (m11 * m22 - m12 * m12), m11, m12, m22, B)
 
 
 @njit
 def reduced_affine(x, p, f0, G):
-    bf = p[_B] + p[_KI] * p[_KW] / p[_R]
+    bf = p[P_B] + p[P_KI] * p[P_KW] / p[P_R]
     m11, m12, m22, det = _accel(x, -bf * x[2], -bf * x[3], p, f0)
     # G = (df/dI) dI_eq/dV = B R^-1, B = slow_jac_z
-    _input_block(p[_KI] / (p[_R] * det), m11, m12, m22, G)
+    _input_block(p[P_KI] / (p[P_R] * det), m11, m12, m22, G)
 
 
 @njit_inline
@@ -292,13 +293,13 @@ def end_effector(q1, q2, p):
 
 @njit
 def n_constraints(p):
-    return 4 + int(p[_NOBS])
+    return 4 + int(p[P_NOBS])
 
 
 @njit_inline
 def end_effector_trig(s1, c1, s12, c12, p):
     """:func:`end_effector` given the angles' sines and cosines."""
-    l = p[_L]
+    l = p[P_L]
     return l * (s1 + s12), -l * (c1 + c12)
 
 
@@ -313,7 +314,8 @@ def obstacle_distance(px, py, cx, cy, r2):
 @njit_inline
 def obstacle_value(px, py, k, p):
     r""":math:`\bar h_{4+k} = \|p - c_k\|^2 - r^2` at the end-effector position ``(px, py)``."""
-    return obstacle_distance(px, py, p[_C0 + 2 * k], p[_C0 + 2 * k + 1], p[_RADIUS] * p[_RADIUS])
+    return obstacle_distance(px, py, p[P_C0 + 2 * k], p[P_C0 + 2 * k + 1],
+                             p[P_RADIUS] * p[P_RADIUS])
 
 
 @njit_inline
@@ -324,7 +326,7 @@ def joint_limit_values(q1, q2, p):
     ``JOINT_LIMIT_SIGN[j]`` along the axis ``JOINT_LIMIT_AXIS[j]`` and zero Hessian
     (``constraints_q``, the barrier and the lane stepper all take them from here).
     """
-    return q1 - p[_QMIN1], p[_QMAX1] - q1, q2 - p[_QMIN2], p[_QMAX2] - q2
+    return q1 - p[P_QMIN1], p[P_QMAX1] - q1, q2 - p[P_QMIN2], p[P_QMAX2] - q2
 
 
 #: The joint each limit constrains and the sign of its gradient (see :func:`joint_limit_values`).
@@ -364,7 +366,7 @@ def obstacle_hessian(dx, dy, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01, h
 def _constraint_values_trig(q1, q2, s1, c1, s12, c12, p, out):
     out[0], out[1], out[2], out[3] = joint_limit_values(q1, q2, p)
     px, py = end_effector_trig(s1, c1, s12, c12, p)
-    for k in range(int(p[_NOBS])):
+    for k in range(int(p[P_NOBS])):
         out[4 + k] = obstacle_value(px, py, k, p)
 
 
@@ -379,7 +381,7 @@ def _slow_and_constraints(x, z, p, out, cval):
     """``slow`` into ``out`` and ``constraint_values`` into ``cval`` from one evaluation of the
     angles; returns ``(m11, m12, m22, det M)``."""
     s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
-    b, ki = p[_B], p[_KI]
+    b, ki = p[P_B], p[P_KI]
     mass = _accel_trig(x, motor_torque(ki, b, z[0], x[2]), motor_torque(ki, b, z[1], x[3]),
                        s1, s2, c2, s12, p, out)
     _constraint_values_trig(x[0], x[1], s1, c1, s12, c12, p, cval)
@@ -396,7 +398,7 @@ def slow_constraints(x, z, u, p, out, cval):
 def slow_constraints_jac(x, z, u, p, out, cval, B):
     """:func:`slow_constraints` and :func:`slow_jac_z` at ``x`` from one mass matrix."""
     m11, m12, m22, det = _slow_and_constraints(x, z, p, out, cval)
-    _input_block(p[_KI] / det, m11, m12, m22, B)
+    _input_block(p[P_KI] / det, m11, m12, m22, B)
 
 
 @njit
@@ -404,7 +406,7 @@ def constraints_q(q1, q2, p, val, grad, hess):
     """Values, gradients ``(N_c, 2)`` and Hessians ``(N_c, 2, 2)`` of :math:`\\bar h_j` in q."""
     s1, c1, _, _, s12, c12 = angles(q1, q2)
     (px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01,
-     hy11) = end_effector_jets(s1, c1, s12, c12, p[_L])
+     hy11) = end_effector_jets(s1, c1, s12, c12, p[P_L])
     lim = joint_limit_values(q1, q2, p)
     for j in range(4):
         axis, sign = JOINT_LIMIT_AXIS[j], JOINT_LIMIT_SIGN[j]
@@ -415,10 +417,10 @@ def constraints_q(q1, q2, p, val, grad, hess):
         hess[j, 0, 1] = 0.0
         hess[j, 1, 0] = 0.0
         hess[j, 1, 1] = 0.0
-    r2 = p[_RADIUS] * p[_RADIUS]
-    for k in range(int(p[_NOBS])):
+    r2 = p[P_RADIUS] * p[P_RADIUS]
+    for k in range(int(p[P_NOBS])):
         j = 4 + k
-        cx, cy = p[_C0 + 2 * k], p[_C0 + 2 * k + 1]
+        cx, cy = p[P_C0 + 2 * k], p[P_C0 + 2 * k + 1]
         dx = px - cx
         dy = py - cy
         val[j] = obstacle_distance(px, py, cx, cy, r2)
@@ -449,7 +451,7 @@ def hocbf_values(x, p, h_out, grad_out):
     g2 = np.empty((n_c, 2))
     h2 = np.empty((n_c, 2, 2))
     constraints_q(x[0], x[1], p, val, g2, h2)
-    hocbf_lift(val, g2, h2, x[2:4], p[_GAMMA], h_out, grad_out)
+    hocbf_lift(val, g2, h2, x[2:4], p[P_GAMMA], h_out, grad_out)
 
 
 @njit
@@ -468,9 +470,9 @@ def reduced_affine_barrier(x, p, f0, G, grad):
     """:func:`reduced_affine` and :func:`barrier` at ``x`` from one evaluation of the angles,
     bit-identical to the two calls (the CBF filter evaluates both at every stage)."""
     s1, c1, s2, c2, s12, c12 = angles(x[0], x[1])
-    bf = p[_B] + p[_KI] * p[_KW] / p[_R]
+    bf = p[P_B] + p[P_KI] * p[P_KW] / p[P_R]
     m11, m12, m22, det = _accel_trig(x, -bf * x[2], -bf * x[3], s1, s2, c2, s12, p, f0)
-    _input_block(p[_KI] / (p[_R] * det), m11, m12, m22, G)
+    _input_block(p[P_KI] / (p[P_R] * det), m11, m12, m22, G)
     return _barrier_trig(x, p, grad, s1, c1, s12, c12)
 
 
@@ -491,7 +493,7 @@ def barrier_value_trig(q1, q2, w1, w2, p, s1, c1, s12, c12, scratch):
 def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
     """The barrier's soft minimum, and with ``with_grad`` (a constant at each call site) its
     gradient into ``grad``: the value does not depend on it."""
-    gamma, rho = p[_GAMMA], p[_RHO]
+    gamma, rho = p[P_GAMMA], p[P_RHO]
     m = math.inf
     s = 0.0
     g0 = 0.0
@@ -515,10 +517,10 @@ def _barrier_core(q1, q2, w1, w2, p, grad, s1, c1, s12, c12, with_grad):
             g2 = a * g2 + b * d2
             g3 = a * g3 + b * d3
     (px, py, j00, j01, j10, j11, hx00, hx01, hx11, hy00, hy01,
-     hy11) = end_effector_jets(s1, c1, s12, c12, p[_L])
-    r2 = p[_RADIUS] * p[_RADIUS]
-    for k in range(int(p[_NOBS])):
-        cx, cy = p[_C0 + 2 * k], p[_C0 + 2 * k + 1]
+     hy11) = end_effector_jets(s1, c1, s12, c12, p[P_L])
+    r2 = p[P_RADIUS] * p[P_RADIUS]
+    for k in range(int(p[P_NOBS])):
+        cx, cy = p[P_C0 + 2 * k], p[P_C0 + 2 * k + 1]
         dx = px - cx
         dy = py - cy
         v = obstacle_distance(px, py, cx, cy, r2)
@@ -558,9 +560,9 @@ def _pd_voltages(x, kp, kd, qt1, qt2, p):
     behind :func:`pd_nominal`)."""
     s1, _, _, _, s12, _ = angles(x[0], x[1])
     g1, g2 = _gravity(s1, s12, p)
-    s = p[_R] / p[_KI]
-    return (s * (kp * (qt1 - x[0]) - kd * x[2] + g1) + p[_KW] * x[2],
-            s * (kp * (qt2 - x[1]) - kd * x[3] + g2) + p[_KW] * x[3])
+    s = p[P_R] / p[P_KI]
+    return (s * (kp * (qt1 - x[0]) - kd * x[2] + g1) + p[P_KW] * x[2],
+            s * (kp * (qt2 - x[1]) - kd * x[3] + g2) + p[P_KW] * x[3])
 
 
 @njit
@@ -590,7 +592,7 @@ def energy(x, p):
     m11, m12, m22 = mass_matrix(x[1], p)
     w1, w2 = x[2], x[3]
     kin = 0.5 * (m11 * w1 * w1 + 2.0 * m12 * w1 * w2 + m22 * w2 * w2)
-    m, l, lc, g = p[_M], p[_L], p[_LC], p[_G]
+    m, l, lc, g = p[P_M], p[P_L], p[P_LC], p[P_G]
     _, c1, _, _, _, c12 = angles(x[0], x[1])
     pot = m * g * (-lc * c1) + m * g * (-l * c1 - lc * c12) + m * g * (lc + l + lc)
     return kin + pot
