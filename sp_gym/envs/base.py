@@ -141,9 +141,10 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         self.last_action = np.zeros(system.n_u)
         #: Steps taken since construction (a wrapper sees whether its inner env stepped).
         self.n_steps_taken = 0
-        #: ``(kernel, params, out)`` of the batch reward, read at the first step after each
-        #: reset (see :meth:`_reward`)
-        self._reward_call: tuple[Callable[..., None], np.ndarray, np.ndarray] | None = None
+        #: ``(kernel, state row, params, out)`` of the batch reward, read at the first step after
+        #: each reset (see :meth:`_reward`)
+        self._reward_call: tuple[Callable[..., None], np.ndarray, np.ndarray, np.ndarray] | None
+        self._reward_call = None
 
     # -- public attributes ---------------------------------------------------------------------
     @property
@@ -371,10 +372,12 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
         call = self._reward_call
         if call is None:
             kernel, params = self.reward_kernel()
-            call = self._reward_call = (kernel, np.ascontiguousarray(params, np.float64),
-                                        np.empty(1))
-        call[0](self._integrator.y.reshape(1, -1), a.reshape(1, -1), call[1], call[2])
-        return float(call[2][0])
+            # (the state's row view is made once: the integrator updates its y in place)
+            call = self._reward_call = (kernel, self._integrator.y.reshape(1, -1),
+                                        np.ascontiguousarray(params, np.float64), np.empty(1))
+        kernel, y_row, params, out = call
+        kernel(y_row, a.reshape(1, -1), params, out)
+        return float(out[0])
 
     # -- to implement ----------------------------------------------------------------------------
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
