@@ -18,6 +18,9 @@ Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) f
    update (default 16 and 128: 2048 samples per update);
 5. ``sp-gym train`` (``--vec native``) with the arm's yaml (``sp_gym/training/hyperparams/
    ppo.yaml``) but those ``n_envs`` and ``n_steps``;
+6. SB3 PPO on ``Pendulum-v1`` as 1, in ``VecNormalize`` (the arm's yaml normalises
+   observations and rewards, as rl-zoo3's Pendulum-v1 hyperparameters do): run 3 against it
+   compares the same SB3 stack on both envs;
 
 and the ratios: each arm run against the Pendulum run with the same ``n_envs`` and against
 run 2. All run in this process, round robin ``--repeats`` times, and each reports its best
@@ -50,12 +53,17 @@ PPO_KW = {"n_steps": 256, "batch_size": 256, "n_epochs": 10,
 BASELINE = {"n_envs": 4, "n_steps": 256}
 
 
-def pendulum(timesteps: int, n_envs: int, seed: int, n_steps: int = 256) -> float:
-    """Steps/s of SB3 PPO on Pendulum-v1."""
+def pendulum(timesteps: int, n_envs: int, seed: int, n_steps: int = 256,
+             normalize: bool = False) -> float:
+    """Steps/s of SB3 PPO on Pendulum-v1 (``normalize``: in ``VecNormalize``, as the arm's
+    yaml and rl-zoo3's Pendulum-v1 hyperparameters have it)."""
     import stable_baselines3 as sb3
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
 
     venv = make_vec_env("Pendulum-v1", n_envs=n_envs, seed=seed)
+    if normalize:
+        venv = VecNormalize(venv, gamma=0.99)
     model = sb3.PPO("MlpPolicy", venv, seed=seed, verbose=0, **{**PPO_KW, "n_steps": n_steps})
     t0 = time.perf_counter()
     model.learn(timesteps)
@@ -109,7 +117,10 @@ def main() -> int:
                 ("SB3 PPO Pendulum-v1", own,
                  lambda r: pendulum(t, own["n_envs"], args.seed, own["n_steps"])),
                 ("train.py ArmMotor-v0 qp --vec native", own,
-                 lambda r: arm(t, "native", own, args.seed, Path(tmp), f"{r}_own_"))]
+                 lambda r: arm(t, "native", own, args.seed, Path(tmp), f"{r}_own_")),
+                ("SB3 PPO Pendulum-v1 VecNormalize", BASELINE,
+                 lambda r: pendulum(t, BASELINE["n_envs"], args.seed, BASELINE["n_steps"],
+                                    normalize=True))]
         best = [0.0] * len(runs)
         for r in range(args.repeats):
             for k, (_, _, run) in enumerate(runs):
@@ -124,6 +135,9 @@ def main() -> int:
         ratios = "" if name.startswith("SB3") else (
             f"{sps / pend[kw['n_envs']]:11.2f}x {sps / dummy:8.2f}x")
         print(f"{name:40s} {kw['n_envs']:6d} {kw['n_steps']:7d} {sps:9.0f} {ratios}")
+    # the arm's yaml normalises (VecNormalize); so does the Pendulum run in the last row
+    print(f"train.py --vec native / Pendulum-v1 in VecNormalize, n_envs {BASELINE['n_envs']}: "
+          f"{best[2] / best[5]:.2f}x")
     return 0
 
 

@@ -58,17 +58,25 @@ def split_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
     keys: list[str] = []
     columns: list[Any] = []  # the keys every env gets, as one sequence of num_envs values each
     partial: list[tuple[str, Any, np.ndarray]] = []  # (key, values, mask) of the others
+    full: dict[int, bool] = {}  # whether a mask selects every env, by mask (often one shared)
     for key, value in info.items():
-        if key.startswith("_") or key in _INTERNAL_KEYS:
+        if key[0] == "_" or key in _INTERNAL_KEYS:
             continue
         mask = info.get("_" + key)
+        if mask is not None:
+            every = full.get(id(mask))
+            if every is None:
+                every = full[id(mask)] = bool(
+                    mask.all() if isinstance(mask, np.ndarray) else all(mask))
+            if every:
+                mask = None
         if isinstance(value, np.ndarray):
             values: Any = value.tolist() if value.ndim == 1 else list(value)
         elif isinstance(value, (list, tuple)):
             values = value
         else:  # a scalar shared by every env
             values = [value] * num_envs
-        if mask is None or (mask.all() if isinstance(mask, np.ndarray) else all(mask)):
+        if mask is None:
             keys.append(key)
             columns.append(values)
         else:

@@ -20,7 +20,8 @@ import numpy as np
 from sp_gym._layout import OUT_ARGMIN, OUT_H, OUT_MARGIN, OUT_U, OUT_V
 from sp_gym.systems.base import SlowFastSystem
 
-__all__ = ["INFO_KEYS", "NONFINITE_INFO", "RESET_INFO_KEYS", "InfoBuilder", "state_safety"]
+__all__ = ["INFO_KEYS", "NONFINITE_INFO", "RESET_INFO_KEYS", "InfoBuilder", "full_mask",
+           "state_safety"]
 
 #: The ``info`` keys every env step reports (stable; wrappers add prefixed keys beside them).
 INFO_KEYS: tuple[str, ...] = (
@@ -34,6 +35,21 @@ NONFINITE_INFO: dict[str, Any] = {
     "min_margin": -math.inf, "min_margin_constraint": -1, "cost": 1.0, "h": math.nan,
     "V": math.nan, "nonfinite": True,
 }
+
+
+_FULL_MASKS: dict[int, np.ndarray] = {}
+
+
+def full_mask(num_envs: int) -> np.ndarray:
+    """The ``_key`` mask of an ``info`` key that every env of a vector env reports: one shared,
+    read-only all-``True`` array per ``num_envs`` (no allocation per key and step; a consumer
+    that wants to change a mask copies it first)."""
+    mask = _FULL_MASKS.get(num_envs)
+    if mask is None:
+        mask = np.ones(num_envs, dtype=bool)
+        mask.flags.writeable = False
+        mask = _FULL_MASKS.setdefault(num_envs, mask)
+    return mask
 
 
 def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, float]:

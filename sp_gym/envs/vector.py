@@ -38,7 +38,7 @@ from sp_gym import _codegen
 from sp_gym._jit import is_compiled
 from sp_gym.envs._parallel import ProcessBatchStepper, check_timeout
 from sp_gym.envs.base import SlowFastEnv
-from sp_gym.envs.info import INFO_KEYS, RESET_INFO_KEYS
+from sp_gym.envs.info import INFO_KEYS, RESET_INFO_KEYS, full_mask
 from sp_gym.errors import (
     InvalidActionError,
     InvalidParameterError,
@@ -348,8 +348,9 @@ class SlowFastVectorEnv(VectorEnv):
         self._prev_done[:] = False
         self._needs_reset = None
         info = self._reset_info(np.ones(self.num_envs, dtype=bool))
+        every = full_mask(self.num_envs)
         for k in RESET_INFO_KEYS:
-            info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
+            info["_" + k] = every
         return self.Y.astype(np.float32), info
 
     def _reset_one(self, i: int) -> None:
@@ -414,7 +415,8 @@ class SlowFastVectorEnv(VectorEnv):
             truncated = active & (self._steps >= self.max_episode_steps)
         # as the single env: a non-finite step keeps the last finite state, reward 0
         info = self._proto.info_builder.step_batch(self.eps, self._out, nonfinite)
-        rewards[nonfinite] = 0.0
+        if nonfinite.any():
+            rewards[nonfinite] = 0.0
         if resetting.any():
             for i in np.flatnonzero(resetting):
                 self._reset_one(int(i))
@@ -425,8 +427,9 @@ class SlowFastVectorEnv(VectorEnv):
                 info[k][resetting] = rinfo[k][resetting]
             info["cost"][resetting] = 0.0
             info["V"][resetting] = np.nan
+        every = full_mask(self.num_envs)
         for k in INFO_KEYS:
-            info[f"_{k}"] = np.ones(self.num_envs, dtype=bool)
+            info["_" + k] = every
         done = terminated | truncated
         if not self._same_step:
             self._prev_done = done

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
+from sp_gym.envs.info import full_mask
 from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import (
@@ -75,11 +76,12 @@ class VectorCBFSafetyFilter(VectorWrapper):
             "filter/evals": st[:, STAT_EVALS].astype(np.int64),
             "filter/fallbacks": (st[:, STAT_INFEASIBLE] + st[:, STAT_FALLBACK]).astype(np.int64),
         }
+        every = full_mask(n)
         for k, v in add.items():
             if k in info:
                 raise KeyError(f"VectorCBFSafetyFilter: info already has key {k!r}")
             info[k] = v
-            info[f"_{k}"] = np.ones(n, dtype=bool)
+            info["_" + k] = every
         return obs, rew, term, trunc, info
 
 
@@ -212,7 +214,7 @@ class VectorSafetyPenalty(VectorWrapper):
         if "penalty" in info:
             raise KeyError("VectorSafetyPenalty: info already has key 'penalty'")
         info["penalty"] = penalty
-        info["_penalty"] = np.ones(n, dtype=bool)
+        info["_penalty"] = full_mask(n)
         return obs, np.asarray(rew, dtype=np.float64) - penalty, term, trunc, info
 
 
