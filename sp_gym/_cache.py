@@ -376,8 +376,9 @@ if _caching is not None:
     class _KernelLocator(_caching._CacheLocator):
         """``cache_dir()/numba/<subpath>/<key>/``, keyed on the kernel's dependency digest."""
 
-        def __init__(self, subpath: str, stamp: str) -> None:
+        def __init__(self, subpath: str, stamp: str, py_file: str) -> None:
             self._stamp = stamp
+            self._py_file = py_file  # numba's "cannot cache" warning names it
             self._path = str(cache_dir() / "numba" / subpath / stamp)
 
         def get_cache_path(self) -> str:
@@ -406,7 +407,7 @@ if _caching is not None:
                 parts = Path(subpath).parts
                 modname = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
                 stamp = dependency_digest((modname,))
-            return cls(subpath, stamp)
+            return cls(subpath, stamp, str(file))
 
     class _KernelCacheImpl(_caching.CompileResultCacheImpl):
         """Numba's compile-result serialisation with sp_gym's locator only (no fallbacks)."""

@@ -342,3 +342,27 @@ def test_user_kernels_get_the_same_keys_and_checks(tmp_path):
     warnings = [s for s in err.splitlines() if "warning" in s]
     assert len(warnings) == 1 and str(entry) in warnings[0] and "corrupt" in warnings[0], err
     assert again["values"]["lab"] == 9.0 and _compiled(again) == {"lab"}
+
+
+def test_an_uncachable_compile_result_warns_instead_of_crashing(tmp_path, monkeypatch):
+    """Numba's check for results it cannot cache (dynamic globals, lifted loops: e.g. some
+    kernels under ``NUMBA_OPT=0``) names the kernel's file; sp_gym's locator provides it (it
+    was missing: an ``AttributeError`` in the middle of ``gym.make``)."""
+    import types
+    import warnings
+
+    from numba.core.errors import NumbaWarning
+
+    from sp_gym import _cache
+    from sp_gym.systems import toy
+
+    monkeypatch.setenv("SP_GYM_CACHE_DIR", str(tmp_path / "cache"))
+    cache = _cache.KernelCache(toy.barrier.py_func)
+    cres = types.SimpleNamespace(lifted=(), library=types.SimpleNamespace(
+        has_dynamic_globals=True), fndesc=types.SimpleNamespace(qualname="toy.barrier"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert cache._impl.check_cachable(cres) is False
+    (warning,) = [w for w in caught if issubclass(w.category, NumbaWarning)]
+    assert warning.filename == str(Path(toy.__file__).resolve())
+    assert "dynamic globals" in str(warning.message)
