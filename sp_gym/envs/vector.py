@@ -6,7 +6,9 @@ single env (its batched entry point), so there is no second copy of the physics.
 a scalar or one value per env, so one vector env runs a whole ``eps`` sweep. Autoreset follows
 gymnasium's ``NEXT_STEP`` mode by default, or ``SAME_STEP`` with ``autoreset_mode="same_step"``
 (what stable-baselines3 expects; see :class:`SlowFastVectorEnv`); ``info`` holds arrays with
-the single env's keys (and ``_key`` masks, as gymnasium's vector envs do).
+the single env's keys, built by the same :class:`sp_gym.envs.info.InfoBuilder`, and ``_key``
+masks as gymnasium's vector envs have them (a key every env reports gets the shared read-only
+all-``True`` :func:`~sp_gym.envs.info.full_mask`: copy it before changing it).
 
 Held-input steps of a system with a lane-parallel stepper (the arm: ``hold_lane_module``) run
 through it instead: the same scheme and operations on the same physics kernels, with the loop
