@@ -224,6 +224,28 @@ def test_resume_keeps_earlier_progress_rows(run_copy: dict[str, Any],
     assert (out / "progress.csv.1").read_bytes() == old and (out / "progress.csv.2").is_file()
 
 
+def test_resume_sets_a_torn_newest_checkpoint_aside(run_copy: dict[str, Any],
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A process killed while SB3 wrote its newest checkpoint (in place) leaves it torn:
+    ``--resume`` then says so on stderr, keeps the torn files as ``*.torn`` and continues from
+    the checkpoint before it (here a copy at 100 steps)."""
+    ckpts = run_copy["out"] / "checkpoints"
+    for name in ("model_{}_steps.zip", "model_vecnormalize_{}_steps.pkl"):
+        shutil.copy(ckpts / name.format(200), ckpts / name.format(100))
+    torn = ckpts / "model_200_steps.zip"
+    whole = torn.read_bytes()
+    torn.write_bytes(whole[: len(whole) // 2])
+    argv = [*base_argv(run_copy["out"], run_copy["hp"]), "--eval-freq", "100",
+            "--eval-episodes", "1", "--checkpoint-freq", "200"]
+    rc, printed, err = train([*argv, "--timesteps", "400", "--resume"], capsys)
+    assert rc == 0, err
+    assert f"the newest checkpoint {torn} is torn" in err
+    assert f"resuming from {ckpts / 'model_100_steps.zip'}" in printed
+    assert (ckpts / "model_200_steps.zip.torn").read_bytes() == whole[: len(whole) // 2]
+    assert (ckpts / "model_vecnormalize_200_steps.pkl.torn").is_file()
+    assert json.loads((run_copy["out"] / "config.json").read_text())["num_timesteps"] == 400
+
+
 def test_checkpoint_freq_zero_writes_no_checkpoints(tmp_path: Path,
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     hp = write_hp(tmp_path / "hp.yaml")

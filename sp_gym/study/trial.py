@@ -67,32 +67,17 @@ def training_finished(trial: Trial, tdir: Path) -> bool:
 
 
 def drop_torn_checkpoints(trial: Trial, tdir: Path) -> list[Path]:
-    """Delete the newest checkpoints that a killed process left half-written (SB3 writes them
-    in place: a model zip that fails its CRC check, or normalisation statistics / a replay
-    buffer that is missing or does not unpickle); return the deleted files."""
-    import pickle
-    import zipfile
+    """Delete the newest checkpoints that a killed process left half-written
+    (:func:`sp_gym.training.train.torn_checkpoint`); return the deleted files. (A trial's
+    directory is the study's to manage; ``sp-gym train --resume`` by hand sets them aside.)"""
+    from sp_gym.training.train import newest_checkpoint, torn_checkpoint
 
-    from sp_gym.training.train import newest_checkpoint
-
+    normalize, off_policy = bool(trial.hyperparams.get("normalize")), trial.algo != "ppo"
     dropped: list[Path] = []
     while (ckpt := newest_checkpoint(tdir)) is not None:
-        steps = ckpt.stem.split("_")[1]
-        parts = [ckpt]
-        if trial.hyperparams.get("normalize"):
-            parts.append(ckpt.with_name(f"model_vecnormalize_{steps}_steps.pkl"))
-        if trial.algo != "ppo":
-            parts.append(ckpt.with_name(f"model_replay_buffer_{steps}_steps.pkl"))
-        try:
-            with zipfile.ZipFile(ckpt) as z:
-                whole = z.testzip() is None
-            for p in parts[1:]:
-                with open(p, "rb") as fh:
-                    pickle.load(fh)
-        except (OSError, zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError):
-            whole = False
-        if whole:
+        if torn_checkpoint(ckpt, normalize, off_policy) is None:
             break
+        steps = ckpt.stem.split("_")[1]
         for p in ckpt.parent.glob(f"model_*_{steps}_steps.*"):
             p.unlink()
             dropped.append(p)

@@ -236,9 +236,48 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
 
 
 def newest_checkpoint(out: Path) -> Path | None:
+    """The newest ``checkpoints/model_<steps>_steps.zip`` of a run directory, or ``None``."""
     ckpts = sorted((out / "checkpoints").glob("model_*_steps.zip"),
                    key=lambda p: int(p.stem.split("_")[1]))
     return ckpts[-1] if ckpts else None
+
+
+def checkpoint_files(ckpt: Path, normalize: bool, off_policy: bool) -> list[Path]:
+    """The files of the checkpoint ``ckpt`` (``model_<steps>_steps.zip``): the model, and the
+    normalisation statistics and replay buffer where the run has them."""
+    steps = ckpt.stem.split("_")[1]
+    files = [ckpt]
+    if normalize:
+        files.append(ckpt.with_name(f"model_vecnormalize_{steps}_steps.pkl"))
+    if off_policy:
+        files.append(ckpt.with_name(f"model_replay_buffer_{steps}_steps.pkl"))
+    return files
+
+
+def torn_checkpoint(ckpt: Path, normalize: bool, off_policy: bool) -> str | None:
+    """Why the checkpoint ``ckpt`` cannot be loaded (SB3 writes checkpoints in place, so a
+    killed process can leave the newest half-written: a model zip that fails its CRC check,
+    statistics or a replay buffer missing or not unpickling), or ``None`` if it is whole."""
+    import pickle
+    import zipfile
+
+    model, *rest = checkpoint_files(ckpt, normalize, off_policy)
+    try:
+        with zipfile.ZipFile(model) as z:
+            # (a truncated file can still parse: the tail of the stored torch archive inside
+            # is itself a zip, so also ask for SB3's own members)
+            missing = {"data", "policy.pth"} - set(z.namelist())
+            bad = z.testzip()
+        if missing:
+            return f"{model.name}: no {' or '.join(sorted(missing))} in the archive (truncated)"
+        if bad is not None:
+            return f"{model.name}: member {bad} fails its CRC check"
+        for part in rest:
+            with open(part, "rb") as fh:
+                pickle.load(fh)
+    except (OSError, zipfile.BadZipFile, EOFError, pickle.UnpicklingError, ValueError) as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 #: What train.py (and evaluate.py, by default) writes into a run directory: ``--overwrite``
@@ -343,6 +382,15 @@ def prepare_run_dir(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> 
     if args.resume:
         check_resume_provenance(args, hp, out)
         ckpt = newest_checkpoint(out)
+        normalize, off_policy = bool(hp.get("normalize")), args.algo != "ppo"
+        while ckpt is not None and (why := torn_checkpoint(ckpt, normalize, off_policy)):
+            # set aside (never deleted): the run resumes from the newest whole checkpoint
+            for part in checkpoint_files(ckpt, normalize, off_policy):
+                if part.exists():
+                    os.replace(part, part.with_name(part.name + ".torn"))
+            print(f"--resume: the newest checkpoint {ckpt} is torn ({why}); set aside as "
+                  "*.torn, resuming from the one before", file=sys.stderr)
+            ckpt = newest_checkpoint(out)
         if ckpt is None and occupied:
             raise InvalidParameterError(
                 f"--resume: no checkpoint in {out / 'checkpoints'} to continue from; use "
