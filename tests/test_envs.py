@@ -487,6 +487,65 @@ def test_arm_default_start_stream_is_unchanged() -> None:
     np.testing.assert_array_equal(env.unwrapped.integrator.y[:2], expected)
 
 
+def test_arm_start_mixture_draws_each_component_with_its_probability() -> None:
+    # wide_start_prob=p: u ~ U[0, 1) first; u >= p -> the init_noise start from the same stream
+    p, narrow = 0.3, 0.1
+    env = gym.make("sp_gym/ArmMotor-v0", init_noise=narrow, wide_start_prob=p,
+                   wide_init_noise=(3.1, 1.3))
+    system = env.unwrapped.system
+    margins = np.empty(system.n_constraints)
+    n_wide = 0
+    seeds = range(400)
+    for seed in seeds:
+        env.reset(seed=seed)
+        y = env.unwrapped.integrator.y
+        rng = np.random.default_rng(seed)
+        if rng.random() >= p:  # narrow component: its first draw (always safe near hanging)
+            expected = [rng.uniform(0.0, narrow), rng.uniform(-narrow, narrow)]
+            np.testing.assert_array_equal(y[:2], expected)
+        else:  # wide component: inside its widths, safe, at rest
+            n_wide += 1
+            assert 0.0 <= y[0] <= 3.1 and abs(y[1]) <= 1.3
+            system.kernels.constraint_values(y[:4], system.p, margins)
+            assert margins.min() >= 0.0
+    # binomial(400, 0.3): mean 120, sd 9.2
+    assert 90 <= n_wide <= 150
+    # and the wide component really is wide: most of its starts are outside the narrow box
+    qs = []
+    for seed in seeds:
+        env.reset(seed=seed)
+        qs.append(env.unwrapped.integrator.y[:2].copy())
+    outside = (np.array(qs)[:, 0] > narrow) | (np.abs(np.array(qs)[:, 1]) > narrow)
+    assert 0.8 * n_wide <= outside.sum() <= n_wide
+
+
+def test_arm_start_mixture_is_the_same_on_the_native_vector_env() -> None:
+    kwargs = {"init_noise": 0.1, "wide_start_prob": 0.5}
+    seeds = list(range(8))
+    venv = gym.make_vec("sp_gym/ArmMotor-v0", num_envs=len(seeds),
+                        vectorization_mode="vector_entry_point", **kwargs)
+    venv.reset(seed=seeds)
+    starts = venv.unwrapped.Y.copy()
+    venv.close()
+    for i, seed in enumerate(seeds):
+        env = gym.make("sp_gym/ArmMotor-v0", **kwargs)
+        env.reset(seed=seed)
+        np.testing.assert_array_equal(starts[i], env.unwrapped.integrator.y)
+    assert (starts[:, 0] > 0.1).any() and (starts[:, 0] <= 0.1).any()  # both components drawn
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"wide_start_prob": -0.1}, "wide_start_prob"), ({"wide_start_prob": 1.5}, "wide_start_prob"),
+    ({"wide_start_prob": math.nan}, "wide_start_prob"),
+    ({"wide_start_prob": "half"}, "wide_start_prob"),
+    ({"wide_init_noise": (1.0, 2.0, 3.0)}, "wide_init_noise"),
+    ({"wide_init_noise": (0.1, -0.1)}, "wide_init_noise"),
+])
+def test_arm_bad_start_mixture(kwargs, name) -> None:
+    with pytest.raises(InvalidParameterError, match=name):
+        gym.make("sp_gym/ArmMotor-v0", **kwargs)
+
+
 @pytest.mark.parametrize("noise", [(1.0, 2.0, 3.0), (0.1, -0.1), (math.nan, 0.1)])
 def test_arm_bad_init_noise(noise) -> None:
     with pytest.raises(InvalidParameterError, match="init_noise"):

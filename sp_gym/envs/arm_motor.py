@@ -37,6 +37,16 @@ def _reward_batch_kernel(y, a, prm, out):
                      + w_action * (a[i, 0] * a[i, 0] + a[i, 1] * a[i, 1])))
 
 
+def _start_widths(name: str, value: Any) -> tuple[float, float]:
+    """``value`` (a number or two numbers, rad, each finite and >= 0) as ``(n1, n2)``;
+    :class:`InvalidParameterError` naming ``name`` otherwise."""
+    widths = [value, value] if np.ndim(value) == 0 else list(np.ravel(value))
+    if len(widths) != 2:
+        raise InvalidParameterError(f"{name} must be a number or two numbers (rad), got {value!r}")
+    n1, n2 = (check_finite_positive(name, v, allow_zero=True) for v in widths)
+    return n1, n2
+
+
 class ArmMotorEnv(SlowFastEnv):
     """A planar two-link arm in the vertical plane whose joints are driven by DC motors.
 
@@ -101,6 +111,14 @@ class ArmMotorEnv(SlowFastEnv):
     exploration that learned swing-ups need. ``reset(options={"state": [q1, q2, w1, w2, I1,
     I2]})`` sets an exact state (the paper's experiment starts at all zeros).
 
+    A mixture of two start distributions: with ``wide_start_prob = p > 0`` each episode first
+    draws :math:`u \\sim U[0, 1)` from the env's generator and starts from the widths
+    ``wide_init_noise`` where :math:`u < p`, from ``init_noise`` otherwise (unsafe draws are
+    redrawn from the same component). Training on such a mixture keeps the hanging start the
+    task begins from in every batch while the wide starts show the learner the target;
+    ``p = 0`` (the default) draws nothing extra, so seeded starts are those of ``init_noise``
+    alone.
+
     ## Episode End
 
     Never terminates on its own except when the state becomes non-finite (``info["nonfinite"]``).
@@ -117,6 +135,9 @@ class ArmMotorEnv(SlowFastEnv):
     |                 |                | (eps < 9.6e-4 at the defaults; DESIGN 3)               |
     | ``q_target``    | ``(pi, 0)``    | target joint angles (rad)                              |
     | ``init_noise``  | ``0.01``       | width of the initial angle noise, or ``(n1, n2)`` (rad) |
+    | ``wide_start_prob`` | ``0.0``    | probability of an episode starting from                |
+    |                 |                | ``wide_init_noise`` instead (Starting State)           |
+    | ``wide_init_noise`` | ``(3.1, 1.3)`` | widths of those wide starts, as ``init_noise``     |
     | ``reward_weights`` | ``(0.5, 1e-3)`` | weights of ``|w|^2`` and ``|a|^2`` in the reward  |
     | ``target_bonus`` | ``2.0``       | height :math:`c` of the Gaussian bonus at the target   |
     | ``bonus_width`` | ``10 deg``     | its width :math:`\\sigma` (rad)                         |
@@ -144,7 +165,9 @@ class ArmMotorEnv(SlowFastEnv):
         dt: float = 0.01,
         substeps: int = 5,
         q_target: Any = (math.pi, 0.0),
-        init_noise: float = 0.01,
+        init_noise: Any = 0.01,
+        wide_start_prob: float = 0.0,
+        wide_init_noise: Any = (3.1, 1.3),
         reward_weights: Any = (0.5, 1e-3),
         target_bonus: float = 2.0,
         bonus_width: float = math.radians(10.0),
@@ -163,13 +186,13 @@ class ArmMotorEnv(SlowFastEnv):
                          violation_tol=violation_tol, render_mode=render_mode, rtol=rtol,
                          atol=atol)
         self.q_target = check_float_array("q_target", q_target, (2,), "two finite angles (rad)")
-        widths = ([init_noise, init_noise] if np.ndim(init_noise) == 0
-                  else list(np.ravel(init_noise)))
-        if len(widths) != 2:
+        self.init_noise = _start_widths("init_noise", init_noise)
+        self.wide_init_noise = _start_widths("wide_init_noise", wide_init_noise)
+        p = check_finite_positive("wide_start_prob", wide_start_prob, allow_zero=True)
+        if p > 1.0:
             raise InvalidParameterError(
-                f"init_noise must be a number or two numbers (rad), got {init_noise!r}")
-        self.init_noise = tuple(check_finite_positive("init_noise", v, allow_zero=True)
-                                for v in widths)
+                f"wide_start_prob is a probability and must lie in [0, 1], got {wide_start_prob!r}")
+        self.wide_start_prob = p
         try:
             w_w, w_a = (float(v) for v in reward_weights)
         except (TypeError, ValueError):
@@ -185,7 +208,11 @@ class ArmMotorEnv(SlowFastEnv):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float32)
 
     def initial_state(self, rng: np.random.Generator) -> np.ndarray:
+        """A safe start at rest drawn with ``rng`` (see Starting State): from ``init_noise``,
+        or with probability ``wide_start_prob`` from ``wide_init_noise``."""
         n1, n2 = self.init_noise
+        if self.wide_start_prob > 0.0 and rng.random() < self.wide_start_prob:
+            n1, n2 = self.wide_init_noise
         y = np.zeros(6)
         margins = np.empty(self.system.n_constraints)
         values = self.system.kernels.constraint_values
@@ -197,8 +224,10 @@ class ArmMotorEnv(SlowFastEnv):
             if margins.min() >= 0.0:
                 return y
         raise InvalidParameterError(
-            f"no safe start in {_MAX_START_DRAWS} draws with init_noise={self.init_noise}; "
-            "narrow it (the safe set is the joint box minus the obstacles)")
+            f"no safe start in {_MAX_START_DRAWS} draws with widths {(n1, n2)} (init_noise="
+            f"{self.init_noise}, wide_init_noise={self.wide_init_noise}, wide_start_prob="
+            f"{self.wide_start_prob}); narrow them (the safe set is the joint box minus the "
+            "obstacles)")
 
     def reward_kernel(self) -> tuple[Callable[..., None], np.ndarray]:
         prm = np.array([self.q_target[0], self.q_target[1], self.target_bonus,
