@@ -967,6 +967,30 @@ def test_eval_arguments_are_validated(tmp_path: Path) -> None:
             train_script.run(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])
 
 
+def test_yaml_eval_freq_is_the_default_cadence(tmp_path: Path) -> None:
+    hp_file = tmp_path / "hp.yaml"
+    hp_file.write_text(yaml.safe_dump({TOY: {**PPO_HP, "eval_freq": 100}}))
+    base = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--seed", "1",
+            "--timesteps", "200", "--hyperparams", str(hp_file), "--eval-episodes", "1", *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        assert train_inprocess([*base, "--out", str(tmp_path / "yaml")])[0] == 0
+        # the command line's --eval-freq wins over the yaml's
+        cli = ["--out", str(tmp_path / "cli"), "--eval-freq", "200"]
+        assert train_inprocess([*base, *cli])[0] == 0
+    assert list(np.load(tmp_path / "yaml" / "evaluations.npz")["timesteps"]) == [100, 200]
+    assert list(np.load(tmp_path / "cli" / "evaluations.npz")["timesteps"]) == [200]
+    # config.json records the cadence used, and eval_freq never reaches the algorithm
+    assert read_config(tmp_path / "yaml")["args"]["eval_freq"] == 100
+    assert read_config(tmp_path / "cli")["args"]["eval_freq"] == 200
+    assert "eval_freq" in common_script.NON_ALGO_KEYS
+    for bad in (-5, "often", 2.5, True):
+        hp_file.write_text(yaml.safe_dump({TOY: {**PPO_HP, "eval_freq": bad}}))
+        with pytest.raises(InvalidParameterError, match="eval_freq"):
+            train_script.run([*base, "--out", str(tmp_path / "bad")])
+        assert not (tmp_path / "bad").exists()  # refused before anything was written
+
+
 def test_resume_keeps_the_evaluation_history(tmp_path: Path) -> None:
     hp = write_hp(tmp_path / "hp.yaml", "ppo")
     out = tmp_path / "run"

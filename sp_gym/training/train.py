@@ -40,7 +40,15 @@ the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution),
 (:class:`sp_gym.wrappers.SafetyPenalty`, training reward only: SB3's Monitor, hence
 ``rollout/ep_rew_mean``, sees the shaped reward; ``evaluate.py`` reports the task reward),
 ``action_noise_std`` (TD3), and
-``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``.
+``lin_<value>`` schedules for ``learning_rate`` / ``clip_range``, and ``eval_freq`` (the default
+of ``--eval-freq`` for that env: a recipe whose policy improves and collapses within
+``100_000`` steps needs the periodic evaluation more often to keep its best policy).
+
+The shipped PPO recipe for ``sp_gym/ArmMotor-v0`` trains on a mixture of start distributions
+(``train_env_kwargs: wide_start_prob``, see :class:`sp_gym.envs.ArmMotorEnv`): half of the
+training episodes start near hanging, as the task does, the other half anywhere in the safe
+part of the swing, which shows the learner the target; the periodic evaluation (and
+``evaluate.py``) use the hanging start with ``env_kwargs: init_noise`` alone.
 """
 
 from __future__ import annotations
@@ -93,9 +101,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env steps between checkpoints (0: none)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: faster on 2 cores)")
-    p.add_argument("--eval-freq", type=int, default=100_000,
+    p.add_argument("--eval-freq", type=int, default=None,
                    help="env steps between evaluations of the deterministic policy (0: none); "
-                        "the best one is kept as best_model.zip")
+                        "the best one is kept as best_model.zip (default: the yaml's "
+                        f"eval_freq, else {DEFAULT_EVAL_FREQ})")
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
     p.add_argument("--resume", action="store_true",
                    help="continue from the newest checkpoint in --out (same --env, --algo, "
@@ -109,6 +118,23 @@ def build_parser() -> argparse.ArgumentParser:
                         "SB3's DummyVecEnv")
     p.add_argument("--no-progress-bar", action="store_true")
     return p
+
+
+#: ``--eval-freq`` where neither the command line nor the yaml's ``eval_freq`` gives one.
+DEFAULT_EVAL_FREQ = 100_000
+
+
+def resolve_eval_freq(eval_freq: int | None, hp: dict[str, Any]) -> int:
+    """Steps between periodic evaluations: ``--eval-freq`` where given, else the yaml's
+    ``eval_freq``, else :data:`DEFAULT_EVAL_FREQ`; an integer >= 0 (0: no evaluations)."""
+    source, value = ("--eval-freq", eval_freq) if eval_freq is not None else (
+        ("eval_freq (yaml)", hp["eval_freq"]) if "eval_freq" in hp
+        else ("--eval-freq", DEFAULT_EVAL_FREQ))
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise InvalidParameterError(
+            f"{source} must be an integer >= 0 (env steps between evaluations; 0: none), "
+            f"got {value!r}")
+    return int(value)
 
 
 #: ``--vec`` choices: sp_gym's native vector env (:mod:`sp_gym.sb3`) or SB3's DummyVecEnv.
@@ -259,7 +285,7 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         parse_eps_dist(args.eps_dist)
     if args.timesteps < 1:
         raise InvalidParameterError(f"--timesteps must be >= 1, got {args.timesteps}")
-    if args.eval_freq < 0 or args.eval_episodes < 1:
+    if (args.eval_freq is not None and args.eval_freq < 0) or args.eval_episodes < 1:
         raise InvalidParameterError(f"need --eval-freq >= 0 and --eval-episodes >= 1, got "
                                     f"{args.eval_freq}, {args.eval_episodes}")
     if args.checkpoint_freq < 0:
@@ -273,6 +299,8 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         raise InvalidParameterError("--resume and --overwrite exclude each other: continue the "
                                     "run in --out or replace it")
     hp = load_hyperparams(args.algo, args.env, args.hyperparams)
+    # the effective cadence goes into config.json's args (None would not say which was used)
+    args.eval_freq = resolve_eval_freq(args.eval_freq, hp)
     check_filter(args.env, args.filter)
     for key in ("learning_rate", "clip_range"):
         if isinstance(hp.get(key), str):
