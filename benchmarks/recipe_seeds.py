@@ -1,0 +1,143 @@
+"""Per-seed summary of trained runs: one row per run directory, for ``docs/training/seeds.csv``.
+
+    python benchmarks/recipe_seeds.py runs/s0 runs/s1 runs/s2 runs/s3 runs/s4 \
+        --out docs/training/seeds.csv
+
+Each run's model (``best_model.zip`` by default, as ``sp-gym evaluate``) is evaluated at one
+``--eps`` on ``--episodes`` episodes through the run's filter, with the run's evaluation
+``env_kwargs`` from its ``config.json`` (e.g. ``init_noise: 0.1``) and the seeds of
+``sp-gym evaluate`` (episode ``k`` reset with ``--seed + k``), so the success rate, violations
+and mean return agree with that script's ``eval.csv`` row. Beyond it the table gives the spread
+of the per-episode returns (standard deviation, minimum, maximum), the worst margin, the run's
+wall-clock training time (``train_seconds`` in ``config.json``) and the steps to the best model
+(``best.json``) and the wall-clock seconds to it (``time/time_elapsed`` of the first
+``progress.csv`` row at or past those steps); ``safe_swing_up`` is
+``success_rate >= --min-success`` with 0 violations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sp_gym.evaluation import make_vector_env, wilson_interval
+from sp_gym.training.common import atomic_write, env_kwargs, set_torch_threads
+from sp_gym.training.evaluate import load_run
+
+COLUMNS = ("run", "seed", "episodes", "success_rate", "violations", "violation_rate", "ci_low",
+           "ci_high", "mean_return", "std_return", "min_return", "max_return",
+           "worst_min_margin", "intervention_rate", "train_seconds", "num_timesteps",
+           "best_timesteps", "seconds_to_best", "safe_swing_up")
+
+
+def episode_stats(run: Path, eps: float, episodes: int, seed: int, which: str) -> dict[str, Any]:
+    """Per-episode returns, violations, margins and successes of ``run``'s policy at ``eps``."""
+    model, config, transform = load_run(run, which)
+    args = config["args"]
+    venv = make_vector_env(args["env"], [eps] * episodes, args["filter"], True,
+                           **env_kwargs(config["hyperparams"]))
+    obs, _ = venv.reset(seed=[seed + k for k in range(episodes)])
+    done = np.zeros(episodes, dtype=bool)
+    returns = np.zeros(episodes)
+    steps = np.zeros(episodes)
+    interventions = np.zeros(episodes)
+    violation = np.zeros(episodes, dtype=bool)
+    margin = np.zeros(episodes)
+    success = np.zeros(episodes, dtype=bool)
+    base = venv.unwrapped
+    while not done.all():
+        o = transform(obs) if transform is not None else obs
+        action, _ = model.predict(o, deterministic=True)
+        obs, r, term, trunc, info = venv.step(np.asarray(action))
+        live = ~done
+        returns[live] += r[live]
+        steps[live] += 1
+        if "filter/intervened" in info:
+            interventions[live] += info["filter/intervened"][live]
+        ended = live & (term | trunc)
+        if ended.any():
+            violation[ended] = info["safety/violation"][ended]
+            margin[ended] = info["safety/min_margin"][ended]
+            success[ended] = base.success()[ended] & ~info["nonfinite"][ended]
+            done |= ended
+    venv.close()
+    return {"returns": returns, "violation": violation, "margin": margin, "success": success,
+            "intervention_rate": float(interventions.sum() / max(steps.sum(), 1)),
+            "config": config}
+
+
+def seconds_to(run: Path, timesteps: int | None) -> float | None:
+    """Training wall clock (``time/time_elapsed`` in ``progress.csv``) when the run had taken
+    ``timesteps`` steps; ``None`` where the run has no such row."""
+    path = run / "progress.csv"
+    if timesteps is None or not path.exists():
+        return None
+    with path.open() as fh:
+        for row in csv.DictReader(fh):
+            steps, elapsed = row.get("time/total_timesteps"), row.get("time/time_elapsed")
+            if steps and elapsed and int(float(steps)) >= timesteps:
+                return float(elapsed)
+    return None
+
+
+def summary(run: Path, eps: float, episodes: int, seed: int, which: str,
+            min_success: float) -> dict[str, Any]:
+    """One row of the table (see the module docstring)."""
+    st = episode_stats(run, eps, episodes, seed, which)
+    config = st["config"]
+    best = run / "best.json"
+    v = int(st["violation"].sum())
+    lo, hi = wilson_interval(v, episodes)
+    success_rate = float(st["success"].mean())
+    best_steps = int(json.loads(best.read_text())["timesteps"]) if best.exists() else None
+    return {
+        "run": str(run), "seed": config["args"]["seed"], "episodes": episodes,
+        "success_rate": success_rate, "violations": v, "violation_rate": v / episodes,
+        "ci_low": round(lo, 4), "ci_high": round(hi, 4),
+        "mean_return": round(float(st["returns"].mean()), 2),
+        "std_return": round(float(st["returns"].std()), 2),
+        "min_return": round(float(st["returns"].min()), 2),
+        "max_return": round(float(st["returns"].max()), 2),
+        "worst_min_margin": float(st["margin"].min()),
+        "intervention_rate": round(st["intervention_rate"], 4),
+        "train_seconds": config.get("train_seconds"),
+        "num_timesteps": config.get("num_timesteps"),
+        "best_timesteps": best_steps, "seconds_to_best": seconds_to(run, best_steps),
+        "safe_swing_up": success_rate >= min_success and v == 0,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("runs", nargs="+", help="run directories written by sp-gym train")
+    p.add_argument("--eps", type=float, default=0.005)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=10_000, help="as sp-gym evaluate's --seed")
+    p.add_argument("--which", choices=("best", "final"), default="best")
+    p.add_argument("--min-success", type=float, default=0.9)
+    p.add_argument("--out", default=None, help="csv file (default: print only)")
+    args = p.parse_args(argv)
+    set_torch_threads(1)
+    rows = [summary(Path(r), args.eps, args.episodes, args.seed, args.which, args.min_success)
+            for r in args.runs]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w.writeheader()
+    w.writerows(rows)
+    if args.out:
+        atomic_write(Path(args.out), buf.getvalue())
+    print(buf.getvalue(), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
