@@ -51,7 +51,9 @@ def train_hp(n_envs: int = 3, env: str = ARM) -> dict[str, Any]:
     # env kwargs that change the reward and (training envs only) the initial states: the
     # bit-for-bit comparison shows that they reach the native envs as the single ones
     hp["env_kwargs"] = {"max_episode_steps": HORIZON, "target_bonus": 0.5, "bonus_width": 0.2}
-    hp["train_env_kwargs"] = {"init_noise": [0.3, 0.2]}
+    # (a mixture of two start distributions, as the shipped arm recipe trains on)
+    hp["train_env_kwargs"] = {"init_noise": [0.3, 0.2], "wide_start_prob": 0.5,
+                              "wide_init_noise": [1.0, 0.5]}
     return hp
 
 

@@ -5,10 +5,18 @@
 # tests/test_zoo.py checks that they agree. See sp_gym/training/zoo/__init__.py.
 sp_gym/ArmMotor-v0:
   n_timesteps: !!float 4e5
-  n_envs: 4
+  n_envs: 16
   normalize: true
+  # sp-gym train's env_kwargs and train_env_kwargs together (rl-zoo3 has one set for training):
+  # the start mixture and the training target bonus of the recipe (see hyperparams/ppo.yaml).
+  # rl-zoo3's own evaluation env gets them too, unless --eval-env-kwargs replaces them; for
+  # the task's (as sp-gym train evaluates), pass --eval-env-kwargs eps:0.005 init_noise:0.1
   env_kwargs:
     eps: 0.005
+    init_noise: 0.1
+    wide_start_prob: 0.5
+    wide_init_noise: [3.1, 1.3]
+    target_bonus: 10.0
   # the stack of sp-gym train, innermost first; outer_monitor (last) moves rl-zoo3's Monitor
   # outside it, so monitor.csv logs the safety/* keys of SafetyMonitor
   env_wrapper:
@@ -26,7 +34,7 @@ sp_gym/ArmMotor-v0:
     - sp_gym.training.callbacks.SafetyStatsCallback:
         print_freq: 5000
   policy: MlpPolicy
-  n_steps: 256
+  n_steps: 128
   batch_size: 256
   n_epochs: 10
   learning_rate: 3.0e-4
