@@ -160,6 +160,9 @@ def test_smoke_train_writes_run_directory(toy_runs: dict[str, Any], algo: str) -
 
     config = read_config(out)
     expected_args = vars(train_script.build_parser().parse_args(run["argv"]))
+    # with the cadence used (--eval-freq, else the yaml's eval_freq, else the default)
+    expected_args["eval_freq"] = train_script.resolve_eval_freq(expected_args["eval_freq"],
+                                                                HP[algo])
     assert config["args"] == expected_args
     assert config["args"]["algo"] == algo and config["args"]["eps"] == 0.05
     assert config["hyperparams"] == HP[algo]
