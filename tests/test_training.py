@@ -160,6 +160,9 @@ def test_smoke_train_writes_run_directory(toy_runs: dict[str, Any], algo: str) -
 
     config = read_config(out)
     expected_args = vars(train_script.build_parser().parse_args(run["argv"]))
+    # with the cadence used (--eval-freq, else the yaml's eval_freq, else the default)
+    expected_args["eval_freq"] = train_script.resolve_eval_freq(expected_args["eval_freq"],
+                                                                HP[algo])
     assert config["args"] == expected_args
     assert config["args"]["algo"] == algo and config["args"]["eps"] == 0.05
     assert config["hyperparams"] == HP[algo]
@@ -965,6 +968,30 @@ def test_eval_arguments_are_validated(tmp_path: Path) -> None:
     for bad in (["--eval-freq", "-1"], ["--eval-episodes", "0"]):
         with pytest.raises(InvalidParameterError, match="eval"):
             train_script.run(["--env", TOY, "--out", str(tmp_path / "r"), *bad, *FAST])
+
+
+def test_yaml_eval_freq_is_the_default_cadence(tmp_path: Path) -> None:
+    hp_file = tmp_path / "hp.yaml"
+    hp_file.write_text(yaml.safe_dump({TOY: {**PPO_HP, "eval_freq": 100}}))
+    base = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--seed", "1",
+            "--timesteps", "200", "--hyperparams", str(hp_file), "--eval-episodes", "1", *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        assert train_inprocess([*base, "--out", str(tmp_path / "yaml")])[0] == 0
+        # the command line's --eval-freq wins over the yaml's
+        cli = ["--out", str(tmp_path / "cli"), "--eval-freq", "200"]
+        assert train_inprocess([*base, *cli])[0] == 0
+    assert list(np.load(tmp_path / "yaml" / "evaluations.npz")["timesteps"]) == [100, 200]
+    assert list(np.load(tmp_path / "cli" / "evaluations.npz")["timesteps"]) == [200]
+    # config.json records the cadence used, and eval_freq never reaches the algorithm
+    assert read_config(tmp_path / "yaml")["args"]["eval_freq"] == 100
+    assert read_config(tmp_path / "cli")["args"]["eval_freq"] == 200
+    assert "eval_freq" in common_script.NON_ALGO_KEYS
+    for bad in (-5, "often", 2.5, True):
+        hp_file.write_text(yaml.safe_dump({TOY: {**PPO_HP, "eval_freq": bad}}))
+        with pytest.raises(InvalidParameterError, match="eval_freq"):
+            train_script.run([*base, "--out", str(tmp_path / "bad")])
+        assert not (tmp_path / "bad").exists()  # refused before anything was written
 
 
 def test_resume_keeps_the_evaluation_history(tmp_path: Path) -> None:
