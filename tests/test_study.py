@@ -103,6 +103,25 @@ def test_bad_study_names_key(change: dict[str, Any], message: str) -> None:
         parse_study({**TINY, **change})
 
 
+def test_eval_freq_follows_the_hyperparameters_as_sp_gym_train_does() -> None:
+    """Without ``train.eval_freq`` a trial evaluates at the hyperparameters' ``eval_freq`` (the
+    arm's PPO recipe: every 25k steps, which its best-model selection relies on), else at
+    ``sp-gym train``'s default; the study's own value wins."""
+    from sp_gym.training.common import load_hyperparams
+    from sp_gym.training.train import DEFAULT_EVAL_FREQ
+
+    arm = {**TINY, "env": "sp_gym/ArmMotor-v0",
+           "train": {k: v for k, v in TINY["train"].items() if k not in ("eval_freq",
+                                                                          "hyperparams")}}
+    assert load_hyperparams("ppo", "sp_gym/ArmMotor-v0")["eval_freq"] == 25_000
+    assert {t.eval_freq for t in parse_study(arm).trials} == {25_000}
+    toy = {**TINY, "train": {k: v for k, v in TINY["train"].items() if k != "eval_freq"}}
+    assert {t.eval_freq for t in parse_study(toy).trials} == {DEFAULT_EVAL_FREQ}
+    assert {t.eval_freq for t in parse_study(TINY).trials} == {0}
+    with pytest.raises(StudyError, match="eval_freq"):
+        parse_study({**arm, "train": {**arm["train"], "hyperparams": {"eval_freq": -1}}})
+
+
 def test_missing_key() -> None:
     with pytest.raises(StudyError, match="missing key 'seeds'"):
         parse_study({k: v for k, v in TINY.items() if k != "seeds"})

@@ -7,13 +7,14 @@ trial trains one policy (``sp-gym train``) and evaluates it over ``eval.eps_grid
     env: sp_gym/ArmMotor-v0
     algo: ppo                                # or a list
     seeds: [0, 1, 2, 3, 4]
-    train: {eps: 0.005, filter: [qp, half_sontag, none], timesteps: 1000000}
+    train: {eps: 0.005, filter: [qp, half_sontag, none], timesteps: 400000}
     eval: {eps_grid: "0.001:0.1:12", episodes: 50, filter: [qp, none]}
 
 Optional keys: ``train.hyperparams`` (a mapping laid over the shipped
 ``sp_gym/training/hyperparams/ALGO.yaml`` block of the env), ``train.hyperparams_file`` (another
 yaml in that format, relative to the study file), ``train.checkpoint_freq``, ``train.eval_freq``,
-``train.eval_episodes``, ``train.vec`` (``sp-gym train``'s flags of the same names),
+``train.eval_episodes``, ``train.vec`` (``sp-gym train``'s flags of the same names;
+``train.eval_freq`` defaults to the hyperparameters' ``eval_freq``, as ``sp-gym train`` does),
 ``eval.seed``, ``eval.which`` (``best`` or ``final``) and ``max_failures`` (retries of a trial
 whose worker dies, default 2).
 """
@@ -38,7 +39,7 @@ TRAIN_KEYS = ("eps", "filter", "timesteps", "hyperparams", "hyperparams_file",
               "checkpoint_freq", "eval_freq", "eval_episodes", "vec")
 EVAL_KEYS = ("eps_grid", "episodes", "filter", "seed", "which")
 #: Defaults of the optional keys (those of ``sp-gym train`` / ``sp-gym evaluate``).
-TRAIN_DEFAULTS = {"checkpoint_freq": 50_000, "eval_freq": 100_000, "eval_episodes": 5,
+TRAIN_DEFAULTS = {"checkpoint_freq": 50_000, "eval_freq": None, "eval_episodes": 5,
                   "vec": None}
 EVAL_DEFAULTS = {"seed": 10_000, "which": "best"}
 MAX_FAILURES = 2
@@ -194,6 +195,7 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
     from sp_gym.evaluation import FILTERS, parse_eps_grid
     from sp_gym.registry import check_filter
     from sp_gym.training.common import ALGOS, load_hyperparams
+    from sp_gym.training.train import resolve_eval_freq
 
     if not isinstance(data, dict):
         raise StudyError(f"{name}: expected a mapping with keys {list(TOP_KEYS[:5])}, got "
@@ -234,7 +236,9 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
                 raise StudyError(f"{key}: unknown filter {f!r}; choose from {list(FILTERS)}")
     timesteps = _int(train["timesteps"], "train.timesteps", 1)
     ckpt = _int(train["checkpoint_freq"], "train.checkpoint_freq", 0)
-    eval_freq = _int(train["eval_freq"], "train.eval_freq", 0)
+    # None: the hyperparameters' eval_freq, else sp-gym train's default (resolved per algo)
+    eval_freq = (None if train["eval_freq"] is None
+                 else _int(train["eval_freq"], "train.eval_freq", 0))
     eval_eps_n = _int(train["eval_episodes"], "train.eval_episodes", 1)
     if train["vec"] not in (None, "native", "dummy"):
         raise StudyError(f"train.vec: expected native or dummy, got {train['vec']!r}")
@@ -264,6 +268,10 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
         except InvalidParameterError as exc:
             raise StudyError(f"env/algo/train.hyperparams_file: {exc}") from None
         hp = {**hp, **overrides}
+        try:
+            algo_eval_freq = resolve_eval_freq(eval_freq, hp)
+        except InvalidParameterError as exc:
+            raise StudyError(f"train.hyperparams: {exc}") from None
         for f in train_filters:
             try:
                 check_filter(env, f, "train.filter")
@@ -277,7 +285,7 @@ def parse_study(data: Any, base: Path = Path("."), source: str = "",
                     filters = tuple(eval_filters or dict.fromkeys([f, "none"]))
                     trials.append(Trial(
                         env=env, algo=algo, seed=seed, filter=f, eps=eps, timesteps=timesteps,
-                        hyperparams=hp, checkpoint_freq=ckpt, eval_freq=eval_freq,
+                        hyperparams=hp, checkpoint_freq=ckpt, eval_freq=algo_eval_freq,
                         eval_episodes=eval_eps_n, vec=train["vec"], eval_grid=grid,
                         eval_episodes_per_eps=episodes, eval_filters=filters,
                         eval_seed=eval_seed, eval_which=ev["which"]))
