@@ -26,9 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from sp_gym.evaluation import make_vector_env, wilson_interval
+from sp_gym.evaluation import make_vector_env, rollout_episodes, wilson_interval
 from sp_gym.training.common import atomic_write, env_kwargs, set_torch_threads
 from sp_gym.training.evaluate import load_run
 
@@ -44,33 +42,12 @@ def episode_stats(run: Path, eps: float, episodes: int, seed: int, which: str) -
     args = config["args"]
     venv = make_vector_env(args["env"], [eps] * episodes, args["filter"], True,
                            **env_kwargs(config["hyperparams"]))
-    obs, _ = venv.reset(seed=[seed + k for k in range(episodes)])
-    done = np.zeros(episodes, dtype=bool)
-    returns = np.zeros(episodes)
-    steps = np.zeros(episodes)
-    interventions = np.zeros(episodes)
-    violation = np.zeros(episodes, dtype=bool)
-    margin = np.zeros(episodes)
-    success = np.zeros(episodes, dtype=bool)
-    base = venv.unwrapped
-    while not done.all():
-        o = transform(obs) if transform is not None else obs
-        action, _ = model.predict(o, deterministic=True)
-        obs, r, term, trunc, info = venv.step(np.asarray(action))
-        live = ~done
-        returns[live] += r[live]
-        steps[live] += 1
-        if "filter/intervened" in info:
-            interventions[live] += info["filter/intervened"][live]
-        ended = live & (term | trunc)
-        if ended.any():
-            violation[ended] = info["safety/violation"][ended]
-            margin[ended] = info["safety/min_margin"][ended]
-            success[ended] = base.success()[ended] & ~info["nonfinite"][ended]
-            done |= ended
+    ep = rollout_episodes(venv, lambda o: model.predict(o, deterministic=True)[0],
+                          [seed + k for k in range(episodes)], transform)
     venv.close()
-    return {"returns": returns, "violation": violation, "margin": margin, "success": success,
-            "intervention_rate": float(interventions.sum() / max(steps.sum(), 1)),
+    return {"returns": ep["returns"], "violation": ep["violation"], "margin": ep["min_margin"],
+            "success": ep["success"],
+            "intervention_rate": float(ep["interventions"].sum() / max(ep["steps"].sum(), 1)),
             "config": config}
 
 

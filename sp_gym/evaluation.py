@@ -392,16 +392,18 @@ def make_vector_env(env_id: str, eps: Sequence[float] | None, filter: str = "qp"
     return venv
 
 
-def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str,
-                            eps: list[float], episodes: int, seed: int, filter: str,
-                            rescale: bool, obs_transform: Callable[[np.ndarray], np.ndarray] | None,
-                            env_kwargs: dict[str, Any]) -> list[dict[str, Any]]:
-    # env j: eps index j // episodes, episode j % episodes
-    grid = np.repeat(np.asarray(eps), episodes)
-    venv = make_vector_env(env_id, list(grid), filter, rescale, **env_kwargs)
-    n = grid.size
-    seeds = [seed + (j % episodes) for j in range(n)]
-    obs, _ = venv.reset(seed=seeds)
+def rollout_episodes(venv: Any, act: Callable[[np.ndarray], np.ndarray], seeds: list[int],
+                     obs_transform: Callable[[np.ndarray], np.ndarray] | None = None
+                     ) -> dict[str, np.ndarray]:
+    """One episode in every env of ``venv`` (:func:`make_vector_env`: a native vector env under
+    :class:`~sp_gym.wrappers.VectorSafetyMonitor`), env ``i`` reset with ``seeds[i]``, under the
+    batched policy ``act(obs) -> actions``; returns per-episode arrays (one entry per env):
+    ``returns`` and ``steps``, ``interventions`` (steps the filter corrected), ``violation``
+    (any violating step), ``min_margin`` (the episode's smallest margin) and ``success`` (the
+    task's success at the end, not after a non-finite state). The envs that ended keep their
+    final state while the others finish."""
+    obs, _ = venv.reset(seed=list(seeds))
+    n = len(seeds)
     done = np.zeros(n, dtype=bool)
     returns = np.zeros(n)
     steps = np.zeros(n)
@@ -424,7 +426,22 @@ def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str
             margin[ended] = info["safety/min_margin"][ended]
             success[ended] = base.success()[ended] & ~info["nonfinite"][ended]
             done |= ended
+    return {"returns": returns, "steps": steps, "interventions": interventions,
+            "violation": violation, "min_margin": margin, "success": success}
+
+
+def _violation_rates_vector(act: Callable[[np.ndarray], np.ndarray], env_id: str,
+                            eps: list[float], episodes: int, seed: int, filter: str,
+                            rescale: bool, obs_transform: Callable[[np.ndarray], np.ndarray] | None,
+                            env_kwargs: dict[str, Any]) -> list[dict[str, Any]]:
+    # env j: eps index j // episodes, episode j % episodes
+    grid = np.repeat(np.asarray(eps), episodes)
+    venv = make_vector_env(env_id, list(grid), filter, rescale, **env_kwargs)
+    n = grid.size
+    ep = rollout_episodes(venv, act, [seed + (j % episodes) for j in range(n)], obs_transform)
     venv.close()
+    returns, steps, interventions = ep["returns"], ep["steps"], ep["interventions"]
+    violation, margin, success = ep["violation"], ep["min_margin"], ep["success"]
     out = []
     for i, e in enumerate(eps):
         sl = slice(i * episodes, (i + 1) * episodes)
