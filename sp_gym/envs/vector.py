@@ -402,7 +402,7 @@ class SlowFastVectorEnv(VectorEnv):
                 self._step_batch(self.Y, A, self.CTX, fallback, self._out)
         else:
             self._step_batch(self.Y, A, self.CTX, active, self._out)
-        nonfinite = active & (self._out[:, OUT_FINITE] <= 0.5)
+        nonfinite = active & ~(self._out[:, OUT_FINITE] > 0.5)  # (a NaN flag counts too)
         if nonfinite.any():
             self.Y[nonfinite] = self._Y_prev[nonfinite]
         if self._pool_bound and self._R is not None:
