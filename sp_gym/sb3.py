@@ -36,13 +36,15 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from sp_gym.envs.vector import SlowFastVectorEnv
 from sp_gym.errors import InvalidParameterError
 from sp_gym.wrappers.safety_monitor import MONITOR_INFO_KEYS
 
-__all__ = ["SB3VecEnv", "make_sb3_vec_env", "split_infos"]  # noqa: F822 (module __getattr__)
+__all__ = ["LeanVecNormalize", "SB3VecEnv", "lean_vec_normalize",  # noqa: F822 (__getattr__)
+           "make_sb3_vec_env", "split_infos"]
 
 #: Keys of the native env's ``info`` that the adapter consumes itself (not copied per env).
 _INTERNAL_KEYS = frozenset({"final_obs", "reset_min_margin", "reset_min_margin_constraint"})
@@ -320,9 +322,115 @@ def _sb3_class() -> type:
     return SB3VecEnv
 
 
+def _moments(arr: np.ndarray) -> tuple[Any, Any]:
+    """``(np.mean(arr, axis=0), np.var(arr, axis=0))``, bit for bit: the same ufunc calls as
+    numpy's ``_mean`` and ``_var`` (``numpy/_core/_methods.py``) without their Python-level
+    argument handling, which is most of their cost on a batch of a few envs."""
+    n = np.intp(arr.shape[0])
+    total = np.add.reduce(arr, axis=0, keepdims=True)
+    np.true_divide(total, n, out=total, casting="unsafe")
+    mean = total[0]  # (a numpy scalar for 1-d input, as np.mean's)
+    x = arr - total
+    np.multiply(x, x, out=x)
+    sq = np.add.reduce(x, axis=0)
+    if isinstance(sq, np.ndarray):
+        var: Any = np.true_divide(sq, n, out=sq, casting="unsafe")
+    else:  # numpy's scalar branch
+        var = sq.dtype.type(sq / n)
+    return mean, var
+
+
+@functools.cache
+def _lean_vec_normalize_class() -> type:
+    """Build :class:`LeanVecNormalize` (a subclass of SB3's ``VecNormalize``) on first use."""
+    import copyreg
+
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    def update(rms: RunningMeanStd, arr: np.ndarray) -> None:
+        if type(rms).update is not RunningMeanStd.update:  # a user's own statistics
+            rms.update(arr)
+            return
+        mean, var = _moments(arr)
+        rms.update_from_moments(mean, var, arr.shape[0])
+
+    class LeanVecNormalize(VecNormalize):
+        """SB3's ``VecNormalize`` with the same numbers, bit for bit, and a fifth of its Python
+        cost per step (``benchmarks/vec_normalize.py``: ~150 us a step on 4 envs, most of it
+        in ``np.mean``/``np.var``'s argument handling and a ``deepcopy`` of the observations).
+
+        Box observations take the lean path; dict observations (and a custom ``obs_rms``)
+        SB3's own. It pickles as a plain ``VecNormalize`` (``save`` writes a file that SB3,
+        rl-zoo3 and ``VecNormalize.load`` read without sp_gym); :func:`lean_vec_normalize`
+        turns a loaded one back into this class.
+        """
+
+        def _lean(self) -> bool:
+            # (no obs_rms without norm_obs; a dict of them for dict observations)
+            return isinstance(self.observation_space, spaces.Box) and \
+                not isinstance(self.__dict__.get("obs_rms"), dict)
+
+        def step_wait(self) -> Any:
+            if not self._lean():
+                return super().step_wait()
+            obs, rewards, dones, infos = self.venv.step_wait()
+            self.old_obs = obs
+            self.old_reward = rewards
+            if self.training and self.norm_obs:
+                update(self.obs_rms, obs)
+            obs = self.normalize_obs(obs)
+            if self.training:
+                self.returns = self.returns * self.gamma + rewards
+                update(self.ret_rms, self.returns)
+            rewards = self.normalize_reward(rewards)
+            if dones.any():
+                for idx in np.flatnonzero(dones).tolist():
+                    if "terminal_observation" in infos[idx]:
+                        infos[idx]["terminal_observation"] = self.normalize_obs(
+                            infos[idx]["terminal_observation"])
+            self.returns[dones] = 0
+            return obs, rewards, dones, infos
+
+        def normalize_obs(self, obs: Any) -> Any:
+            if not isinstance(obs, np.ndarray) or not self._lean():
+                return super().normalize_obs(obs)
+            if not self.norm_obs:
+                return obs.copy()  # SB3 deep-copies; for an array that is a copy
+            rms = self.obs_rms
+            return np.clip((obs - rms.mean) / np.sqrt(rms.var + self.epsilon), -self.clip_obs,
+                           self.clip_obs).astype(np.float32)
+
+        def __reduce_ex__(self, protocol: Any) -> Any:
+            # pickled (``save``) as SB3's own class, so the file needs no sp_gym to load
+            # (copyreg's reconstructor: __newobj__ must name the object's own class)
+            return copyreg._reconstructor, (VecNormalize, object, None), self.__getstate__()
+
+    LeanVecNormalize.__module__ = __name__
+    LeanVecNormalize.__qualname__ = "LeanVecNormalize"
+    return LeanVecNormalize
+
+
+def lean_vec_normalize(vec_normalize: Any) -> Any:
+    """The same ``VecNormalize`` object (statistics, settings and wrapped env), as a
+    :class:`LeanVecNormalize`; e.g. ``lean_vec_normalize(VecNormalize.load(path, venv))``.
+    A subclass of ``VecNormalize`` other than SB3's own is returned unchanged."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    cls = _lean_vec_normalize_class()
+    if not isinstance(vec_normalize, VecNormalize):
+        raise TypeError(f"lean_vec_normalize needs an SB3 VecNormalize, got "
+                        f"{type(vec_normalize).__name__}")
+    if type(vec_normalize) is VecNormalize:
+        vec_normalize.__class__ = cls  # adds no state: only step_wait/normalize_obs differ
+    return vec_normalize
+
+
 def __getattr__(name: str) -> Any:
     if name == "SB3VecEnv":
         return _sb3_class()
+    if name == "LeanVecNormalize":
+        return _lean_vec_normalize_class()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

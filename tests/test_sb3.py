@@ -411,3 +411,149 @@ def test_vector_penalty_needs_the_filter_for_interventions():
     venv.reset()
     _, rew, _, infos = venv.step(np.ones((2, 1), dtype=np.float32))
     assert all(info["penalty"] == 2.0 * info["cost"] for info in infos)
+
+
+# ---------------------------------------------------------------------------------------------
+# LeanVecNormalize: SB3's VecNormalize, the same numbers bit for bit
+# ---------------------------------------------------------------------------------------------
+
+def _scripted_vec_env(n: int = 4, dim: int = 5, steps: int = 200, seed: int = 0) -> Any:
+    """An SB3 VecEnv replaying random float32 observations over six orders of magnitude,
+    rewards, and episode ends carrying ``terminal_observation``; it records the actions."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    rng = np.random.default_rng(seed)
+    scale = np.logspace(-3, 3, dim)
+    obs = (rng.normal(size=(steps + 1, n, dim)) * scale + scale).astype(np.float32)
+    rew = rng.normal(size=(steps, n)).astype(np.float32) * 10
+    dones = rng.random((steps, n)) < 0.1
+
+    class Scripted(VecEnv):
+        def __init__(self) -> None:
+            super().__init__(n, gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32),
+                             gym.spaces.Box(-1, 1, (1,), np.float32))
+            self.t = 0
+            self.actions: list[np.ndarray] = []
+
+        def reset(self) -> np.ndarray:
+            self.t = 0
+            return obs[0].copy()
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self.actions.append(actions)
+
+        def step_wait(self) -> Any:
+            t = self.t
+            self.t += 1
+            infos: list[dict[str, Any]] = [{} for _ in range(n)]
+            for i in np.flatnonzero(dones[t]):
+                infos[i]["terminal_observation"] = obs[t + 1, i] * 2 + 1
+            return obs[t + 1].copy(), rew[t].copy(), dones[t].copy(), infos
+
+        def close(self) -> None:
+            pass
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            return [None] * n
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            pass
+
+        def env_method(self, *args: Any, **kwargs: Any) -> list[Any]:
+            return [None] * n
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            return [False] * n
+
+    return Scripted()
+
+
+def _assert_same_stats(a: Any, b: Any, returns: bool = True) -> None:
+    assert a.norm_obs == b.norm_obs
+    for name in ("obs_rms", "ret_rms")[0 if a.norm_obs else 1:]:
+        ra, rb = getattr(a, name), getattr(b, name)
+        assert ra.count == rb.count
+        np.testing.assert_array_equal(ra.mean, rb.mean)
+        np.testing.assert_array_equal(ra.var, rb.var)
+    if returns:
+        np.testing.assert_array_equal(a.returns, b.returns)
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"norm_reward": False}, {"norm_obs": False},
+                                    {"training": False}, {"clip_obs": 0.5, "gamma": 0.9}])
+def test_lean_vec_normalize_matches_sb3_bit_for_bit(kwargs):
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sp_gym.sb3 import LeanVecNormalize, lean_vec_normalize
+
+    ref = VecNormalize(_scripted_vec_env(), **kwargs)
+    lean = lean_vec_normalize(VecNormalize(_scripted_vec_env(), **kwargs))
+    assert type(lean) is LeanVecNormalize and isinstance(lean, VecNormalize)
+    np.testing.assert_array_equal(ref.reset(), lean.reset())
+    ends = 0
+    for _ in range(200):
+        a = np.zeros((4, 1), np.float32)
+        (oa, ra, da, ia), (ob, rb, db, ib) = ref.step(a), lean.step(a)
+        assert oa.dtype == ob.dtype and ra.dtype == rb.dtype
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(da, db)
+        for x, y in zip(ia, ib, strict=True):
+            assert x.keys() == y.keys()
+            if "terminal_observation" in x:
+                ends += 1
+                np.testing.assert_array_equal(x["terminal_observation"],
+                                              y["terminal_observation"])
+        np.testing.assert_array_equal(ref.get_original_obs(), lean.get_original_obs())
+        np.testing.assert_array_equal(ref.get_original_reward(), lean.get_original_reward())
+        _assert_same_stats(ref, lean)
+    assert ends > 50
+    probe = np.linspace(-5, 5, 20, dtype=np.float32).reshape(4, 5)
+    np.testing.assert_array_equal(ref.normalize_obs(probe), lean.normalize_obs(probe))
+    assert lean.normalize_obs(probe) is not probe
+
+
+def test_lean_vec_normalize_on_the_arm_stack(tmp_path):
+    """On the training stack itself (terminal observations at the horizon included)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sp_gym.sb3 import lean_vec_normalize
+
+    a = VecNormalize(build("native", tmp_path, "qp"), gamma=0.99)
+    b = lean_vec_normalize(VecNormalize(build("native", tmp_path, "qp"), gamma=0.99))
+    ta, tb = rollout(a, HORIZON + 3, seed=5), rollout(b, HORIZON + 3, seed=5)
+    for (oa, ra, da, ia), (ob, rb, db, ib) in zip(ta[1:], tb[1:], strict=True):
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        for x, y in zip(ia, ib, strict=True):
+            if "terminal_observation" in x:
+                np.testing.assert_array_equal(x["terminal_observation"],
+                                              y["terminal_observation"])
+    _assert_same_stats(a, b)
+    a.close()
+    b.close()
+
+
+def test_lean_vec_normalize_saves_a_plain_vec_normalize(tmp_path):
+    """``save`` writes a file that SB3 loads as its own ``VecNormalize`` (no sp_gym class in
+    the pickle); :func:`lean_vec_normalize` turns it back, statistics intact."""
+    import pickle
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sp_gym.sb3 import LeanVecNormalize, lean_vec_normalize
+
+    lean = lean_vec_normalize(VecNormalize(_scripted_vec_env()))
+    lean.reset()
+    for _ in range(50):
+        lean.step(np.zeros((4, 1), np.float32))
+    path = tmp_path / "vecnormalize.pkl"
+    lean.save(str(path))
+    assert b"sp_gym" not in path.read_bytes()
+    loaded = VecNormalize.load(str(path), _scripted_vec_env())
+    assert type(loaded) is VecNormalize
+    _assert_same_stats(lean, loaded, returns=False)  # (set_venv zeroes the returns)
+    assert type(lean_vec_normalize(loaded)) is LeanVecNormalize
+    assert type(pickle.loads(pickle.dumps(lean))) is VecNormalize
+    with pytest.raises(TypeError, match="needs an SB3 VecNormalize, got list"):
+        lean_vec_normalize([])

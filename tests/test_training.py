@@ -756,6 +756,8 @@ def test_safety_stats_callback_window_stats(capsys: pytest.CaptureFixture[str]) 
     cb, model = _callback(window=100, print_freq=4)
     _drive(cb, model)
     logged = model.logger.name_to_value
+    assert "safety/violation_rate" not in logged  # recorded at the rollout's end, not per step
+    cb.on_rollout_end()
     assert logged["safety/violation_rate"] == pytest.approx(0.5)
     assert logged["safety/min_margin"] == pytest.approx(-0.1)
     assert logged["safety/intervention_rate"] == pytest.approx((3 / 4 + 0 / 2) / 2)
@@ -765,6 +767,7 @@ def test_safety_stats_callback_window_stats(capsys: pytest.CaptureFixture[str]) 
 
     cb, model = _callback(window=1, print_freq=0)  # only the last episode (env 0's)
     _drive(cb, model)
+    cb.on_rollout_end()
     logged = model.logger.name_to_value
     assert logged["safety/violation_rate"] == 1.0
     assert logged["safety/intervention_rate"] == pytest.approx(0.75)

@@ -17,7 +17,9 @@ class SafetyStatsCallback(BaseCallback):
     """Log episode violation rate, intervention rate and minimum margin (TensorBoard + stdout).
 
     Reads the ``safety/*`` keys that :class:`sp_gym.wrappers.SafetyMonitor` writes at episode end
-    and the per-step ``filter/intervened`` flag, over a window of the last ``window`` episodes.
+    and the per-step ``filter/intervened`` flag, over a window of the last ``window`` episodes;
+    records them to the logger at the end of each rollout (SB3 dumps its logger after one) and
+    prints them every ``print_freq`` calls.
     """
 
     def __init__(self, window: int = 100, print_freq: int = 5000, verbose: int = 0) -> None:
@@ -40,24 +42,31 @@ class SafetyStatsCallback(BaseCallback):
         dones = self.locals.get("dones", np.zeros(len(infos), dtype=bool))
         self._steps += 1
         self._intervened += [bool(info.get("filter/intervened", False)) for info in infos]
-        for i in np.flatnonzero(dones):
-            info = infos[i]
-            if "safety/violation" in info:
-                self._violations.append(float(info["safety/violation"]))
-                self._margins.append(float(info["safety/min_margin"]))
-                self._interventions.append(self._intervened[i] / max(self._steps[i], 1))
-                self._steps[i] = 0
-                self._intervened[i] = 0
-        if self._violations:
-            self.logger.record("safety/violation_rate", float(np.mean(self._violations)))
-            self.logger.record("safety/min_margin", float(np.min(self._margins)))
-            self.logger.record("safety/intervention_rate", float(np.mean(self._interventions)))
+        if dones.any():
+            for i in np.flatnonzero(dones):
+                info = infos[i]
+                if "safety/violation" in info:
+                    self._violations.append(float(info["safety/violation"]))
+                    self._margins.append(float(info["safety/min_margin"]))
+                    self._interventions.append(self._intervened[i] / max(self._steps[i], 1))
+                    self._steps[i] = 0
+                    self._intervened[i] = 0
         if self.print_freq and self.n_calls % self.print_freq == 0 and self._violations:
             print(f"[{self.num_timesteps} steps] episodes={len(self._violations)} "
                   f"violation_rate={np.mean(self._violations):.3f} "
                   f"intervention_rate={np.mean(self._interventions):.3f} "
                   f"min_margin={np.min(self._margins):.4f}", flush=True)
         return True
+
+    def _on_rollout_end(self) -> None:
+        # Recorded once per rollout, not per step: SB3's logger keeps only the last value of a
+        # key until it dumps, which it does after a rollout, so per-step records (three
+        # reductions over the window each) were ~10% of a training step's time and all but the
+        # last were overwritten unseen.
+        if self._violations:
+            self.logger.record("safety/violation_rate", float(np.mean(self._violations)))
+            self.logger.record("safety/min_margin", float(np.min(self._margins)))
+            self.logger.record("safety/intervention_rate", float(np.mean(self._interventions)))
 
 
 class SaveBestStats(BaseCallback):

@@ -95,7 +95,9 @@ def load_run(run: Path, which: str = "final"):
         args = config["args"]
         dummy = DummyVecEnv([lambda: make_env(args["env"], args["eps"] or None, args["filter"],
                                               **env_kwargs(config["hyperparams"]))])
-        vn = VecNormalize.load(str(stats), dummy)
+        from sp_gym.sb3 import lean_vec_normalize
+
+        vn = lean_vec_normalize(VecNormalize.load(str(stats), dummy))
         vn.training = False
         transform = vn.normalize_obs
     return model, config, transform

@@ -246,12 +246,14 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
     records when, and lets ``--resume`` continue the comparison."""
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from sp_gym.sb3 import lean_vec_normalize
     from sp_gym.training.callbacks import ResumableEvalCallback, SaveBestStats
 
     eval_env = make_vec_env(args, hp, out, training=False)
     if isinstance(venv, VecNormalize):
         # statistics are copied from the training env before every evaluation
-        eval_env = VecNormalize(eval_env, training=False, norm_reward=False, gamma=venv.gamma)
+        eval_env = lean_vec_normalize(
+            VecNormalize(eval_env, training=False, norm_reward=False, gamma=venv.gamma))
     n_envs = int(hp.get("n_envs", 1))
     cb = ResumableEvalCallback(eval_env, callback_on_new_best=SaveBestStats(out),
                                n_eval_episodes=args.eval_episodes,
@@ -466,6 +468,7 @@ def run(argv: Sequence[str] | None = None) -> int:
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from sp_gym.sb3 import lean_vec_normalize
     from sp_gym.training.callbacks import SafetyStatsCallback
 
     out = Path(args.out)
@@ -482,6 +485,7 @@ def run(argv: Sequence[str] | None = None) -> int:
             venv = VecNormalize.load(str(stats), venv)
         else:
             venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=hp.get("gamma", 0.99))
+        venv = lean_vec_normalize(venv)  # the same numbers, a fifth of the Python per step
     if ckpt is not None:
         import stable_baselines3 as sb3
 
