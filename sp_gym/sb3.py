@@ -374,11 +374,12 @@ def _lean_vec_normalize_class() -> type:
         def step_wait(self) -> Any:
             if not self._lean():
                 return super().step_wait()
+            obs: Any
             obs, rewards, dones, infos = self.venv.step_wait()
             self.old_obs = obs
             self.old_reward = rewards
             if self.training and self.norm_obs:
-                update(self.obs_rms, obs)
+                update(self.obs_rms, obs)  # type: ignore[arg-type]
             obs = self.normalize_obs(obs)
             if self.training:
                 self.returns = self.returns * self.gamma + rewards
@@ -397,14 +398,15 @@ def _lean_vec_normalize_class() -> type:
                 return super().normalize_obs(obs)
             if not self.norm_obs:
                 return obs.copy()  # SB3 deep-copies; for an array that is a copy
-            rms = self.obs_rms
+            rms: Any = self.obs_rms
             return np.clip((obs - rms.mean) / np.sqrt(rms.var + self.epsilon), -self.clip_obs,
                            self.clip_obs).astype(np.float32)
 
         def __reduce_ex__(self, protocol: Any) -> Any:
             # pickled (``save``) as SB3's own class, so the file needs no sp_gym to load
             # (copyreg's reconstructor: __newobj__ must name the object's own class)
-            return copyreg._reconstructor, (VecNormalize, object, None), self.__getstate__()
+            return (copyreg._reconstructor,  # type: ignore[attr-defined]
+                    (VecNormalize, object, None), self.__getstate__())
 
     LeanVecNormalize.__module__ = __name__
     LeanVecNormalize.__qualname__ = "LeanVecNormalize"
