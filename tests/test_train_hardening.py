@@ -139,6 +139,8 @@ def test_overwrite_replaces_the_run(run_copy: dict[str, Any],
                                     capsys: pytest.CaptureFixture[str]) -> None:
     out = run_copy["out"]
     (out / "notes.txt").write_text("mine")  # not train.py's: left alone
+    old_events = set(out.glob("events.out.tfevents.*"))  # SB3's TensorBoard log, in the root
+    assert old_events
     rc, _, _ = train([*base_argv(out, run_copy["hp"]), "--timesteps", "100", "--eval-freq", "0",
                       "--checkpoint-freq", "100", "--overwrite"], capsys)
     assert rc == 0
@@ -147,6 +149,8 @@ def test_overwrite_replaces_the_run(run_copy: dict[str, Any],
                  "checkpoints/model_200_steps.zip"):
         assert not (out / name).exists(), name
     assert (out / "notes.txt").read_text() == "mine"
+    new_events = set(out.glob("events.out.tfevents.*"))
+    assert len(new_events) == 1 and not new_events & old_events
     config = json.loads((out / "config.json").read_text())
     assert config["num_timesteps"] == 100 and config["args"]["overwrite"] is True
     assert evaluate_script.run_files(out, "best")[0] == out / "model.zip"

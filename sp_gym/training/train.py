@@ -440,6 +440,10 @@ def prepare_run_dir(args: argparse.Namespace, hp: dict[str, Any], out: Path) -> 
             (out / name).unlink(missing_ok=True)
         for old in out.glob("progress.csv.*"):
             old.unlink()
+        # SB3's TensorBoard logger writes into the run's root; left there, TensorBoard would
+        # show the replaced run's curves with the new run's
+        for old in out.glob("events.out.tfevents.*"):
+            old.unlink()
         for name in RUN_DIRS:
             shutil.rmtree(out / name, ignore_errors=True)
     if ckpt is not None and (out / "progress.csv").exists():
