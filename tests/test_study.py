@@ -426,3 +426,24 @@ def test_report_aggregates_across_seeds(tmp_path: Path) -> None:
     assert "| 2 | 0.01 | 0.01 | 0.75 |" in qp
     none = md.split("## ppo, trained with filter `none`")[1].split("## ")[0]
     assert "seeds [0, 1]" in none
+
+
+@pytest.mark.parametrize("name", ["arm_filters", "arm_filters_quick"])
+def test_shipped_study_results_rebuild_from_their_trials(name: str, tmp_path: Path) -> None:
+    """The committed ``docs/studies/NAME`` aggregate is what ``sp-gym study report`` builds
+    from the committed trial directories (a change of the report code shows up here)."""
+    import shutil
+
+    from sp_gym.study.report import write_report
+
+    src = Path(__file__).resolve().parents[1] / "docs" / "studies" / name
+    copy = tmp_path / name
+    shutil.copytree(src / "trials", copy / "trials")
+    rows = write_report(copy, log=lambda _: None)
+    assert (copy / "study.csv").read_bytes() == (src / "study.csv").read_bytes()
+    assert (copy / "report.md").read_bytes() == (src / "report.md").read_bytes()
+    spec = yaml.safe_load((src / "study.yaml").read_text())
+    n_trials = len(list((src / "trials").glob("*/done")))
+    assert n_trials == len(spec["seeds"]) * len(spec["train"]["filter"])
+    n_eps = len({row["eps"] for row in rows})
+    assert len(rows) == n_trials * len(spec["eval"]["filter"]) * n_eps
