@@ -4,7 +4,10 @@ Not imported directly. Each (system, feedback law) pair gets its own instance in
 names below are bound: the system kernels ``slow``, ``fast``, ``z_eq``, ``cvals`` (constraint
 values), ``slow_cv`` (both at once), ``slow_cv_jac`` (with ``jac_z`` too), ``project``,
 ``jac_z``, ``switch``, ``fast_mode``, ``barrier``, the feedback kernel ``fb``, the dimensions
-``n_x``, ``n_z``, ``n_u``, the decorators ``jit`` and ``jit_inline`` and ``unliteral``. The
+``n_x``, ``n_z``, ``n_u``, ``has_modes`` (whether ``switch`` is a system's own, not
+``always_smooth``: without modes the kink location below is left out of the compiled code,
+with the separate ``substep`` it alone calls, about 7 s of a cold start), the decorators
+``jit`` and ``jit_inline`` and ``unliteral``. The
 body imports the context's layout (header slots ``HDR_*``, output slots ``OUT_*``, the ETD
 table's rows ``C_*`` and the scratch rows ``W_*``) from :mod:`sp_gym._layout` and the ETDRK4
 helpers from :mod:`sp_gym.integrate` (the lane stepper calls the same ones). A cacheable instance
@@ -288,7 +291,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         h = adapt[A_H_LAST]
     h_min = dt * 1e-7
     t = 0.0
-    have_k1 = False
+    have_k1 = no
     fac = 1.0
     while t < dt * (1.0 - 1e-12):
         h = min(h, dt - t)
@@ -316,7 +319,8 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
         b1, a1 = substep_inline(x, z, a, eps, h, c, diag, p, fp, stats, u, cval, work, bmat,
                                 best, arg, have_k1, d0 > 0.0, z0)
         d1 = switch(z, x, z0, p)
-        if stiff and d0 > 0.0 and d1 < 0.0:
+        # (has_modes is a compile-time constant: numba prunes this branch before typing it)
+        if has_modes and stiff and d0 > 0.0 and d1 < 0.0:
             # Locate the kink: theta in (0, 1) with switch(z(theta h)) = 0, integrating the trial
             # sub-steps in the smooth mode of the start (no projection, no mode change inside),
             # so that the switching function is a smooth function of theta.
@@ -362,7 +366,7 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
             h_coef = -1.0
             if stiff:
                 project(z, p)
-            have_k1 = False
+            have_k1 = no
         else:
             if stiff:
                 project(z, p)
@@ -425,9 +429,9 @@ def step(x, z, a, eps, dt, n_sub, coef, diag, p, fp, stats, u, cval, work, bmat,
                     for i in range(n_z):
                         z[i] = z0[i]
                     h = max(h * fac, h_min)
-                    have_k1 = False
+                    have_k1 = no
                     continue
-                have_k1 = True
+                have_k1 = yes
             best, arg = b1, a1
             if have_k1:  # the margins at the new state, from cache_k1
                 best, arg = fold_margin(cval, best, arg)

@@ -323,7 +323,10 @@ def _build_stepper(system_type: type[SlowFastSystem], fb_kernel: Callable[..., N
         "slow_cv_jac": k.slow_constraints_jac,
         "barrier": k.barrier, "fb": fb_kernel,
     }
-    constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u}
+    from sp_gym.systems.common import always_smooth
+
+    constants = {"n_x": system_type.n_x, "n_z": system_type.n_z, "n_u": system_type.n_u,
+                 "has_modes": k.switch_function is not always_smooth}
     # the layout (sp_gym._layout) and the ETD helpers are imported by the template's body
     mod = _codegen.instantiate("sp_gym._stepper_template", bindings, constants, {})
     return mod.step_ctx, (mod.step_batch if _codegen.is_compiled_module(mod) else None)

@@ -11,6 +11,7 @@ from sp_gym import _codegen
 from sp_gym._fastmath import sincos
 from sp_gym._jit import HAVE_NUMBA, njit
 from sp_gym.systems import arm as arm_mod
+from sp_gym.systems import common as common_mod
 
 
 @njit
@@ -129,3 +130,25 @@ def test_fused_stage_kernels_equal_the_separate_ones_bit_for_bit(system_name):
         for got in (cv1, cv2):
             np.testing.assert_array_equal(got, cv)
         np.testing.assert_array_equal(B2, B)
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="generated modules need numba")
+@pytest.mark.parametrize("env_id, moded", [("sp_gym/Toy-v0", False),
+                                            ("sp_gym/ArmMotor-v0", False),
+                                            ("sp_gym/PlantOptimizer-v0", True)])
+def test_kink_location_only_in_steppers_of_systems_with_modes(env_id, moded):
+    """The stepper's kink location (and the called ``substep`` only it uses) is compiled only
+    for a system with its own ``switch_function``; without modes the branch is pruned."""
+    import gymnasium as gym
+
+    import sp_gym  # noqa: F401
+
+    env = gym.make(env_id).unwrapped
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    stepper = env.integrator.stepper
+    namespace = stepper.py_func.__globals__
+    assert namespace["has_modes"] is moded
+    assert (namespace["switch"] is not common_mod.always_smooth) is moded
+    if not moded:
+        assert not namespace["substep"].signatures  # never typed, so never compiled
