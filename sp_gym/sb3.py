@@ -356,9 +356,10 @@ def _lean_vec_normalize_class() -> type:
         rms.update_from_moments(mean, var, arr.shape[0])
 
     class LeanVecNormalize(VecNormalize):
-        """SB3's ``VecNormalize`` with the same numbers, bit for bit, and a fifth of its Python
-        cost per step (``benchmarks/vec_normalize.py``: ~150 us a step on 4 envs, most of it
-        in ``np.mean``/``np.var``'s argument handling and a ``deepcopy`` of the observations).
+        """SB3's ``VecNormalize`` with the same numbers, bit for bit, and less Python per step:
+        ``benchmarks/vec_normalize.py`` times it at 0.72-0.89 of SB3's 145-214 us a step on 4
+        envs. It skips ``np.mean``/``np.var``'s argument handling and a ``deepcopy`` of the
+        observations; what remains is numpy's cost per call on arrays of a few rows.
 
         Box observations take the lean path; dict observations (and a custom ``obs_rms``)
         SB3's own. It pickles as a plain ``VecNormalize`` (``save`` writes a file that SB3,

@@ -61,8 +61,8 @@ class SafetyStatsCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         # Recorded once per rollout, not per step: SB3's logger keeps only the last value of a
         # key until it dumps, which it does after a rollout, so per-step records (three
-        # reductions over the window each) were ~10% of a training step's time and all but the
-        # last were overwritten unseen.
+        # reductions over the window each, 110-160 us of a 4-env PPO step of ~3.7 ms) were
+        # all but the last overwritten unseen.
         if self._violations:
             self.logger.record("safety/violation_rate", float(np.mean(self._violations)))
             self.logger.record("safety/min_margin", float(np.min(self._margins)))
