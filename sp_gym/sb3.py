@@ -381,7 +381,7 @@ def _lean_vec_normalize_class() -> type:
             self.old_reward = rewards
             if self.training and self.norm_obs:
                 update(self.obs_rms, obs)  # type: ignore[arg-type]
-            obs = self.normalize_obs(obs)
+            obs = self._normalize_array(obs)
             if self.training:
                 self.returns = self.returns * self.gamma + rewards
                 update(self.ret_rms, self.returns)
@@ -389,7 +389,7 @@ def _lean_vec_normalize_class() -> type:
             if dones.any():
                 for idx in np.flatnonzero(dones).tolist():
                     if "terminal_observation" in infos[idx]:
-                        infos[idx]["terminal_observation"] = self.normalize_obs(
+                        infos[idx]["terminal_observation"] = self._normalize_array(
                             infos[idx]["terminal_observation"])
             self.returns[dones] = 0
             return obs, rewards, dones, infos
@@ -397,6 +397,10 @@ def _lean_vec_normalize_class() -> type:
         def normalize_obs(self, obs: Any) -> Any:
             if not isinstance(obs, np.ndarray) or not self._lean():
                 return super().normalize_obs(obs)
+            return self._normalize_array(obs)
+
+        def _normalize_array(self, obs: np.ndarray) -> np.ndarray:
+            """``normalize_obs`` of a Box observation (the caller has checked ``_lean``)."""
             if not self.norm_obs:
                 return obs.copy()  # SB3 deep-copies; for an array that is a copy
             rms: Any = self.obs_rms

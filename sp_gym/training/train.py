@@ -489,7 +489,7 @@ def run(argv: Sequence[str] | None = None) -> int:
             venv = VecNormalize.load(str(stats), venv)
         else:
             venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=hp.get("gamma", 0.99))
-        venv = lean_vec_normalize(venv)  # the same numbers, a fifth of the Python per step
+        venv = lean_vec_normalize(venv)  # the same numbers, less Python per step
     if ckpt is not None:
         import stable_baselines3 as sb3
 
