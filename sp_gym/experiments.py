@@ -199,8 +199,9 @@ def sample_arm_safe_set(n: int, seed: int) -> np.ndarray:
         # joint-limit HOCBFs bound the velocities: -g (q - q_min) <= w <= g (q_max - q)
         w1 = rng.uniform(-g * (q1 - prm.q_min[0]), g * (prm.q_max[0] - q1))
         w2 = rng.uniform(-g * (q2 - prm.q_min[1]), g * (prm.q_max[1] - q2))
+        grad = np.empty(4)
         for x in np.column_stack([q1, q2, w1, w2]):
-            if arm.barrier(x)[0] >= 0.0:
+            if arm.kernels.barrier(x, arm.p, grad) >= 0.0:  # arm.barrier(x)[0], unallocated
                 out.append(x)
                 if len(out) == n:
                     break
@@ -213,7 +214,8 @@ def arm_constants(method: str = "half_sontag", sigma: float = 0.1, kp: float = 1
     """Theorem 1's constants for the arm, estimated over samples of :math:`C`."""
     arm = ArmSystem()
     samples = sample_arm_safe_set(n_samples, seed)
-    return estimate_constants(arm, arm_policy(method, sigma, kp, kd), samples,
+    # the closed loop's own compiled kernel (arm_policy's law, the one simulate() runs)
+    return estimate_constants(arm, arm_feedback(method, sigma, kp, kd), samples,
                               arm.default_alpha, arm.default_eta, refine=refine,
                               in_set=lambda x: arm.barrier(x)[0] >= 0.0)
 
@@ -329,10 +331,10 @@ def toy_experiment(eps_grid: Iterable[float] = TOY_EPS,
 def toy_constants(n_grid: int = 20001) -> TheoremConstants:
     """Theorem 1's constants for the toy, exact to a grid of :math:`C = [-\\beta, \\beta]`."""
     toy = ToySystem()
-    flt = CBFFilter(toy, "qp", alpha=1.0, eta=0.1)
     beta = toy.params.beta
     xs = np.linspace(-beta, beta, n_grid)[:, None]
-    return estimate_constants(toy, lambda x: flt(x, [2.0 * math.sin(x[0])]).u, xs, 1.0, 0.1,
+    # pi(x) = CBF-QP of 2 sin x: the closed loop's own compiled kernel (toy_feedback)
+    return estimate_constants(toy, toy_feedback(alpha=1.0, eta=0.1, k=2.0), xs, 1.0, 0.1,
                               bounds=boundary_layer_bounds(toy), exact=True)
 
 

@@ -22,6 +22,8 @@ from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.composite import (
     boundary_layer_bounds,
     composite_barrier,
+    estimate_constants,
+    feedback_policy,
     quadratic_bounds,
     solve_lyapunov,
 )
@@ -221,3 +223,58 @@ def test_env_info_v_equals_composite_barrier(env_id: str, filtered: bool) -> Non
         # the fast state is off the slow manifold (eps > 0): U > 0, so V < h
         assert info["V"] < info["h"]
     env.close()
+
+
+def _reference_constants(system, policy, samples, fd_step=1e-6):
+    """Theorem 1's sampled suprema by the allocating wrappers, one sample at a time."""
+    n_x = system.n_x
+    lf, lh, lrs, lzeq = [], [], [], []
+    for x in samples:
+        bmat = np.empty((n_x, system.n_z))
+        system.kernels.slow_jac_z(x, system.p, bmat)
+        lf.append(np.linalg.norm(bmat, 2))
+        lh.append(np.linalg.norm(system.barrier(x)[1]))
+        lrs.append(np.linalg.norm(system.reduced(x, policy(x))))
+        jac = np.empty((system.n_z, n_x))
+        for i in range(n_x):
+            e = np.zeros(n_x)
+            e[i] = fd_step
+            jac[:, i] = (system.z_eq(x + e, policy(x + e))
+                         - system.z_eq(x - e, policy(x - e))) / (2 * fd_step)
+        lzeq.append(np.linalg.norm(jac, 2))
+    return max(lf), max(lh), max(lrs), max(lzeq)
+
+
+def test_estimate_constants_matches_per_sample_reference_and_the_compiled_policy() -> None:
+    from sp_gym import experiments as ex
+
+    arm = ArmSystem()
+    samples = ex.sample_arm_safe_set(200, seed=3)
+    assert all(arm.barrier(x)[0] >= 0.0 for x in samples)
+    flt = CBFFilter(arm, "half_sontag", sigma=0.1)
+    target = np.array([math.pi, 0.0])
+
+    def policy(x):
+        return flt(x, arm.pd_voltage(x, target, 10.0, 4.0)).u
+
+    ref = _reference_constants(arm, policy, samples)
+    by_callable = estimate_constants(arm, policy, samples, arm.default_alpha, arm.default_eta)
+    assert (by_callable.L_f, by_callable.L_h, by_callable.L_rs, by_callable.L_zeq) == ref
+    # the same law as a compiled Feedback (the kernel the integrator runs): same to rounding
+    fb = ex.arm_feedback("half_sontag", 0.1, 10.0, 4.0)
+    by_kernel = estimate_constants(arm, fb, samples, arm.default_alpha, arm.default_eta)
+    assert (by_kernel.L_f, by_kernel.L_h) == ref[:2]
+    assert by_kernel.L_rs == pytest.approx(ref[2], rel=1e-12)
+    assert by_kernel.L_zeq == pytest.approx(ref[3], rel=1e-8)  # central differences of 1e-6
+    u = feedback_policy(arm, fb)(samples[0])
+    assert np.allclose(u, policy(samples[0]), rtol=1e-12, atol=1e-12)
+    # refinement only raises the sampled suprema, and stays inside C
+    refined = estimate_constants(arm, fb, samples, arm.default_alpha, arm.default_eta,
+                                 refine=1, in_set=lambda x: arm.barrier(x)[0] >= 0.0)
+    assert refined.L_h >= by_kernel.L_h and refined.L_zeq >= by_kernel.L_zeq
+
+
+def test_estimate_constants_rejects_samples_of_the_wrong_width() -> None:
+    arm = ArmSystem()
+    with pytest.raises(InvalidParameterError, match=r"samples must have shape \(n, 4\)"):
+        estimate_constants(arm, lambda x: np.zeros(2), np.zeros((5, 3)), 1.0, 0.1)

@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from sp_gym._layout import N_STATS
 from sp_gym.errors import InvalidParameterError
+from sp_gym.integrate import Feedback
 from sp_gym.systems.base import SlowFastSystem
 
 
@@ -162,7 +164,30 @@ def eps_bar_from_constants(c: TheoremConstants, n_nu: int = 20001) -> tuple[floa
     return float(f(v)), float(v)
 
 
-def estimate_constants(system: SlowFastSystem, policy: Callable[[np.ndarray], np.ndarray],
+def feedback_policy(system: SlowFastSystem, feedback: Feedback
+                    ) -> Callable[[np.ndarray], np.ndarray]:
+    """The closed-loop input :math:`\\pi(x)` of a compiled stage feedback ``u = k(x, z, a)``
+    that does not depend on ``z`` or ``a`` (a filter of a nominal on the reduced model, e.g.
+    :func:`~sp_gym.safety.filters.filter_feedback` with ``nominal_params``).
+
+    The law's own kernel is called, the one the integrator evaluates at every stage, with
+    ``z = 0`` and ``a = 0``. The returned array is a buffer reused by the next call: copy it to
+    keep it.
+    """
+    kernel, p = feedback.kernel, system.p
+    fp = feedback.params.copy()  # the law's writable copy (scratch past its parameters)
+    z, a = np.zeros(system.n_z), np.zeros(system.n_u)
+    u, stats = np.empty(system.n_u), np.zeros(N_STATS)
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        kernel(x, z, a, p, fp, u, stats)
+        return u
+
+    return policy
+
+
+def estimate_constants(system: SlowFastSystem,
+                       policy: Callable[[np.ndarray], np.ndarray] | Feedback,
                        samples: np.ndarray, alpha: float, eta: float,
                        bounds: BoundaryLayerBounds | None = None, exact: bool = False,
                        refine: int = 0, in_set: Callable[[np.ndarray], bool] | None = None,
@@ -173,52 +198,82 @@ def estimate_constants(system: SlowFastSystem, policy: Callable[[np.ndarray], np
     1-D :math:`C`), optionally improved by ``refine`` local Nelder-Mead searches started from the
     best samples (kept inside :math:`C` by ``in_set``). Sampled suprema are *lower* bounds of the
     true ones, so a sampled :math:`\\bar\\epsilon` is an estimate, not a certificate.
-    ``policy(x)`` is the closed-loop input :math:`\\pi(x)`; :math:`\\nabla z^{eq}_\\pi` is taken
-    by central differences of step ``fd_step``.
+    ``policy`` is the closed-loop input :math:`\\pi(x)`: a callable ``x -> u``, or a compiled
+    :class:`~sp_gym.integrate.Feedback` that ignores ``z`` and ``a`` (evaluated through
+    :func:`feedback_policy`, about 20x faster per sample). :math:`\\nabla z^{eq}_\\pi` is
+    taken by central differences of step ``fd_step``.
     """
-    samples = np.atleast_2d(np.asarray(samples, dtype=np.float64))
-    n_x, n_z = system.n_x, system.n_z
-    bmat = np.empty((n_x, n_z))
+    samples = np.ascontiguousarray(np.atleast_2d(np.asarray(samples, dtype=np.float64)))
+    n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
+    if samples.ndim != 2 or samples.shape[1] != n_x:
+        raise InvalidParameterError(
+            f"samples must have shape (n, {n_x}) for {type(system).__name__}, got "
+            f"{samples.shape}")
+    # the system's kernels on preallocated buffers: the allocating, validating wrappers
+    # (system.barrier, system.z_eq, ...) cost more than the kernels at 10^5 calls
+    k, p = system.kernels, system.p
+    pi = (feedback_policy(system, policy) if isinstance(policy, Feedback) else
+          lambda x: np.asarray(policy(x), dtype=np.float64).reshape(n_u))
+    grad, zbuf, fbuf = np.empty(n_x), np.empty(n_z), np.empty(n_x)
+    steps = [np.eye(n_x)[i] * fd_step for i in range(n_x)]
 
-    def lf(x: np.ndarray) -> float:
-        system.kernels.slow_jac_z(x, system.p, bmat)
-        return float(np.linalg.norm(bmat, 2))
+    # a matrix constant fills its matrix at x (its value is the matrix's spectral norm, taken
+    # over all samples in one batched SVD); a vector constant returns its vector's norm
+    def f_jac_z(x: np.ndarray, out: np.ndarray) -> None:
+        k.slow_jac_z(x, p, out)
+
+    def zeq_jac(x: np.ndarray, out: np.ndarray) -> None:
+        for i, e in enumerate(steps):
+            xp, xm = x + e, x - e
+            k.z_eq(xp, pi(xp), p, zbuf)
+            out[:, i] = zbuf
+            k.z_eq(xm, pi(xm), p, zbuf)
+            out[:, i] -= zbuf
+            out[:, i] /= 2 * fd_step
 
     def lh(x: np.ndarray) -> float:
-        return float(np.linalg.norm(system.barrier(x)[1]))
+        k.barrier(x, p, grad)
+        return float(np.linalg.norm(grad))
 
     def lrs(x: np.ndarray) -> float:
-        return float(np.linalg.norm(system.reduced(x, policy(x))))
+        u = pi(x)
+        k.z_eq(x, u, p, zbuf)
+        k.slow(x, zbuf, u, p, fbuf)
+        return float(np.linalg.norm(fbuf))
 
-    def zeq_pi(x: np.ndarray) -> np.ndarray:
-        return system.z_eq(x, policy(x))
+    def spectral(fill: Callable[[np.ndarray, np.ndarray], None], shape: tuple[int, int]
+                 ) -> tuple[np.ndarray, Callable[[np.ndarray], float]]:
+        mats = np.empty((samples.shape[0], *shape))
+        for x, m in zip(samples, mats):
+            fill(x, m)
+        one = np.empty(shape)
 
-    def lzeq(x: np.ndarray) -> float:
-        jac = np.empty((n_z, n_x))
-        for i in range(n_x):
-            e = np.zeros(n_x)
-            e[i] = fd_step
-            jac[:, i] = (zeq_pi(x + e) - zeq_pi(x - e)) / (2 * fd_step)
-        return float(np.linalg.norm(jac, 2))
+        def at(x: np.ndarray) -> float:
+            fill(x, one)
+            return float(np.linalg.norm(one, 2))
+        return np.linalg.norm(mats, 2, axis=(1, 2)), at
 
-    def sup(fn: Callable[[np.ndarray], float]) -> float:
-        vals = np.array([fn(x) for x in samples])
+    def sup(vals: np.ndarray, fn: Callable[[np.ndarray], float]) -> float:
         best = float(np.max(vals))
         if refine > 0:
             from scipy.optimize import minimize
 
-            for k in np.argsort(vals)[-refine:]:
+            for j in np.argsort(vals)[-refine:]:
                 def neg(v: np.ndarray) -> float:
                     if in_set is not None and not in_set(v):
                         return 0.0
                     return -fn(v)
-                res = minimize(neg, samples[k], method="Nelder-Mead",
+                res = minimize(neg, samples[j], method="Nelder-Mead",
                                options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 400})
                 if in_set is None or in_set(res.x):
                     best = max(best, -float(res.fun))
         return best
 
+    def sup_vector(fn: Callable[[np.ndarray], float]) -> float:
+        return sup(np.array([fn(x) for x in samples]), fn)
+
     b = bounds if bounds is not None else boundary_layer_bounds(system)
     return TheoremConstants(
-        L_f=sup(lf), L_h=sup(lh), L_rs=sup(lrs), L_zeq=sup(lzeq), L_alpha=float(alpha),
+        L_f=sup(*spectral(f_jac_z, (n_x, n_z))), L_h=sup_vector(lh), L_rs=sup_vector(lrs),
+        L_zeq=sup(*spectral(zeq_jac, (n_z, n_x))), L_alpha=float(alpha),
         b1=b.b1, b2=b.b2, b3=b.b3, b4=b.b4, eta=float(eta), exact=exact)
