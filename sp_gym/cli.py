@@ -59,7 +59,7 @@ def _rollout(args: argparse.Namespace) -> int:
 def _reproduce(args: argparse.Namespace) -> int:
     from sp_gym.reproduce import run
 
-    run(args.experiment, args.out, figures=not args.no_figures)
+    run(args.experiment, args.out, figures=not args.no_figures, workers=args.workers)
     return 0
 
 
@@ -154,6 +154,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="reproduce_out",
                     help="output directory (default: reproduce_out)")
     rp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    rp.add_argument("--workers", type=_positive_int, default=None,
+                    help="processes running the sweeps side by side (default: this machine's "
+                    "CPUs; 1: one after another in this process); the results do not depend "
+                    "on it")
     rp.set_defaults(func=_reproduce)
     _add_study_parser(sub)
     for name, (_, summary) in _PASSTHROUGH.items():

@@ -8,6 +8,7 @@ returns per-``eps`` safety numbers, the critical ``eps`` (bisection to a relativ
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -152,22 +153,29 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
     eps, runs, crit = _sweep(f"arm/{method}", eps_grid, run, progress, rtol, tol)
     progress("arm: reduced model")
     base = simulate(arm, 0.0, fb, y0, horizon, substeps=6, rtol=RTOL, atol=ATOL)
-    consts: TheoremConstants | None = None
-    eps_bar, nu = float("nan"), float("nan")
-    if certify:
-        progress("arm: Theorem 1 constants (sampling C)")
-        consts = arm_constants(method, sigma, kp, kd, n_samples, seed)
-        eps_bar, nu = eps_bar_from_constants(consts)
     dist = [float(math.hypot(r.y[-1, 0] - target[0], r.y[-1, 1] - target[1])) for r in runs]
-    return SweepResult(
-        name="arm", eps=eps, runs=runs, baseline=base, critical=crit, eps_bar=eps_bar,
-        constants=consts, V0=float(runs[0].V[0]) if runs else float(base.V[0]),
+    res = SweepResult(
+        name="arm", eps=eps, runs=runs, baseline=base, critical=crit, eps_bar=float("nan"),
+        constants=None, V0=float(runs[0].V[0]) if runs else float(base.V[0]),
         params=dict(method=method, sigma=sigma, alpha=arm.default_alpha, eta=arm.default_eta,
                     hocbf_gamma=arm.params.hocbf_gamma, rho=arm.params.rho, kp=kp, kd=kd,
-                    q_target=list(target), horizon=horizon, dt=0.01, nu=nu,
+                    q_target=list(target), horizon=horizon, dt=0.01, nu=float("nan"),
                     constants_exact=False, n_samples=n_samples, seed=seed),
         constraint_names=arm.constraint_names,
         extra={"final_distance_to_target": dist}, tol=tol)
+    if not certify:
+        return res
+    progress("arm: Theorem 1 constants (sampling C)")
+    return certified(res, arm_constants(method, sigma, kp, kd, n_samples, seed))
+
+
+def certified(res: SweepResult, constants: TheoremConstants) -> SweepResult:
+    """``res`` with Theorem 1's ``eps_bar`` (and its ``nu``) from ``constants``, which must be
+    those of ``res``'s closed loop (e.g. :func:`arm_constants` with its method and gains): lets
+    the sampling of the constants run apart from the sweep."""
+    eps_bar, nu = eps_bar_from_constants(constants)
+    return dataclasses.replace(res, eps_bar=eps_bar, constants=constants,
+                               params={**res.params, "nu": nu})
 
 
 def arm_feedback(method: str = "half_sontag", sigma: float = 0.1, kp: float = 10.0,

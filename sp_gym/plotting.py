@@ -105,10 +105,11 @@ def arm_figures(res: SweepResult, path: Path) -> Path:
     c = np.empty(arm.n_constraints)
     values = arm.kernels.constraint_values
     assert values is not None, "completed kernels always have constraint_values"
-    for i in range(Q1.shape[0]):
-        for j in range(Q1.shape[1]):
-            values(np.radians([Q1[i, j], Q2[i, j], 0.0, 0.0]), arm.p, c)
-            worst[i, j] = c.min()
+    x = np.zeros(4)  # (q1, q2, 0, 0): the constraints at rest
+    for (i, j), q1_deg in np.ndenumerate(Q1):
+        x[0], x[1] = math.radians(q1_deg), math.radians(Q2[i, j])
+        values(x, arm.p, c)
+        worst[i, j] = c.min()
     axes[2].contourf(Q1, Q2, worst, levels=[-1e9, 0.0], colors=["#f4a6a6"])
     axes[2].set_xlabel("q1 (deg)")
     axes[2].set_ylabel("q2 (deg)")

@@ -22,7 +22,9 @@ EXPERIMENTS = ("toy", "arm", "optimizer")
 
 
 class _Progress:
-    """A tqdm bar when tqdm is installed and stderr is a terminal, else one line per item."""
+    """A tqdm bar when tqdm is installed and stderr is a terminal, else one line per item
+    (stamped with the seconds since the start at which it happened, also for a line relayed
+    from another process: ``when`` is its ``time.time()``)."""
 
     def __init__(self, total: int) -> None:
         self._bar = None
@@ -33,14 +35,15 @@ class _Progress:
                              disable=None, dynamic_ncols=True)
         except ImportError:
             pass
-        self._t0 = time.perf_counter()
+        self._t0 = time.time()
 
-    def __call__(self, what: str) -> None:
+    def __call__(self, what: str, when: float | None = None) -> None:
         if self._bar is not None and not self._bar.disable:
             self._bar.set_description(what[:40])
             self._bar.update(1)
         else:
-            print(f"[{time.perf_counter() - self._t0:6.1f}s] {what}", file=sys.stderr, flush=True)
+            t = (time.time() if when is None else when) - self._t0
+            print(f"[{t:6.1f}s] {what}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self._bar is not None:
@@ -90,9 +93,22 @@ def _write_csv(res: SweepResult, path: Path) -> None:
         w.writerows(rows)
 
 
+def default_workers() -> int:
+    """The CPUs this process may run on (``os.sched_getaffinity`` where available)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return max(1, os.cpu_count() or 1)
+
+
 def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = True,
-        log: Callable[[str], None] = print) -> dict[str, Any]:
+        log: Callable[[str], None] = print, workers: int | None = None) -> dict[str, Any]:
     """Run the experiments; write ``out/summary.json``, one CSV per sweep and the figures.
+
+    The sweeps (the toy, the arm under each of its three filters, the plant) run as separate
+    jobs on ``workers`` processes (default: :func:`default_workers`; ``1`` runs them one after
+    another in this process). Every job is deterministic, so the files do not depend on
+    ``workers``.
 
     Everything is written into a hidden temporary directory inside ``out`` first and moved into
     ``out`` (one rename per file, ``summary.json`` last) only once every experiment and figure
@@ -103,6 +119,10 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
     for n in names:
         if n not in EXPERIMENTS:
             raise ValueError(f"unknown experiment {n!r}; choose from {EXPERIMENTS + ('all',)}")
+    if workers is None:
+        workers = default_workers()
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     out = Path(out)
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
@@ -110,7 +130,7 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
     # inside ``out``: the same file system, so the final moves are renames
     work = Path(tempfile.mkdtemp(prefix=".partial-", dir=out))
     try:
-        summary = _run_into(names, which, out, work, figures, log)
+        summary = _run_into(names, which, out, work, figures, workers)
     except BaseException:
         shutil.rmtree(work, ignore_errors=True)
         if created and not any(out.iterdir()):
@@ -130,75 +150,203 @@ def _move_into(work: Path, out: Path) -> None:
         os.replace(f, out / f.name)
 
 
-def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures: bool,
-              log: Callable[[str], None]) -> dict[str, Any]:
-    """The experiments of :func:`run`, written into ``work``; returns the summary."""
-    counts = {"toy": 2 * (len(ex.TOY_EPS) + 12), "arm": 3 * (len(ex.ARM_EPS) + 12) + 2,
-              "optimizer": len(ex.OPTIMIZER_EPS) + 12}
-    warm = None
-    if len(names) > 1:
-        # compile the later experiments' kernels in a second process (overlaps on 2 cores;
-        # a no-op when they are already in the on-disk cache)
-        import multiprocessing as mp
+#: A job of :func:`run`: ``(experiment, the arm's filter, "constants" or None)``.
+Job = tuple[str, str | None]
+#: The jobs of each experiment.
+_JOBS: dict[str, list[Job]] = {"toy": [("toy", None)],
+         "arm": [("arm", "half_sontag"), ("arm", "qp"), ("arm", "softplus"),
+                 ("arm", "constants")],
+         "optimizer": [("optimizer", None)]}
 
-        warm = mp.get_context("spawn").Process(target=ex.warm_up, args=(names[1:],), daemon=True)
-        warm.start()
-    bar = _Progress(sum(counts[n] for n in names))
-    summary: dict[str, Any] = {}
-    results: dict[str, Any] = {}
+
+def _lines(job: Job) -> int:
+    """About how many progress lines ``job`` prints (the bar's total)."""
+    return {"toy": 2 * (len(ex.TOY_EPS) + 12), "optimizer": len(ex.OPTIMIZER_EPS) + 12,
+            "arm": 1 if job[1] == "constants" else len(ex.ARM_EPS) + 13}[job[0]]
+
+
+
+def _run_job(job: Job, work: str, figures: bool, progress: Callable[[str], None]) -> Any:
+    """One sweep, and the figure drawn from it alone: the toy's, the arm's (its certified
+    ``half_sontag`` run) or the plant's."""
+    name, method = job
+    path = Path(work)
+    if name == "toy":
+        res: Any = ex.toy_experiment(progress=progress)
+    elif name == "arm" and method == "constants":  # the half_sontag run's Theorem 1 constants
+        progress("arm: Theorem 1 constants (sampling C)")
+        return ex.arm_constants("half_sontag")
+    elif name == "arm":
+        res = ex.arm_experiment(method=method or "half_sontag", certify=False,
+                                progress=progress)
+    elif name == "optimizer":
+        res = ex.optimizer_experiment(progress=progress)
+    else:
+        raise ValueError(f"unknown reproduce job {job!r}")
+    if figures:
+        from sp_gym import plotting
+
+        if name == "toy":
+            plotting.toy_phase_plane(res, path / "toy_phase_plane.png")
+        elif name == "arm" and method == "half_sontag":
+            plotting.arm_figures(res, path / "arm.png")
+        elif name == "optimizer":
+            plotting.optimizer_figure(res, path / "optimizer.png")
+    return res
+
+
+def _take_jobs(jobs: Any, results: Any, work: str, figures: bool) -> None:
+    """A worker process: run jobs from ``jobs`` until its ``None``, reporting to ``results``
+    (``("line", time, text)``, ``("done", job, result)``, ``("error", job, text)``, then
+    ``("exit",)``). Ctrl-C is the parent's to handle (it terminates the workers)."""
+    import signal
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        while (job := jobs.get()) is not None:
+            try:
+                res = _run_job(job, work, figures,
+                               lambda text: results.put(("line", time.time(), text)))
+            except Exception as err:
+                results.put(("error", job, f"{type(err).__name__}: {err}\n"
+                             + "".join(traceback.format_exception(err))))
+                return
+            results.put(("done", job, res))
+    finally:
+        results.put(("exit",))
+
+
+def _run_jobs(jobs: list[Job], work: Path, figures: bool, workers: int,
+              progress: Callable[[str, float | None], None]) -> dict[Job, Any]:
+    """Run ``jobs``, each exactly once, on this process and ``workers - 1`` spawned ones.
+
+    Every process takes the next job from one queue when it is free (in ``jobs``' order), so
+    a process compiling kernels for minutes on a cold cache never holds up the others. This
+    process relays the workers' progress lines whenever it reports its own and while it waits
+    for their last jobs; a worker's failure stops the run with its traceback.
+    """
+    n_workers = min(workers, len(jobs)) - 1
+    if n_workers == 0:
+        return {job: _run_job(job, str(work), figures, lambda t: progress(t, None))
+                for job in jobs}
+    import multiprocessing as mp
+    import queue as queue_mod
+
+    ctx = mp.get_context("spawn")
+    todo, inbox = ctx.Queue(), ctx.Queue()
+    for job in jobs:
+        todo.put(job)
+    for _ in range(n_workers + 1):  # one stop per process, this one included
+        todo.put(None)
+    results: dict[Job, Any] = {}
+    exited = 0
+
+    def handle(msg: tuple[Any, ...]) -> None:
+        nonlocal exited
+        if msg[0] == "line":
+            progress(msg[2], msg[1])
+        elif msg[0] == "done":
+            results[msg[1]] = msg[2]
+        elif msg[0] == "error":
+            raise RuntimeError(f"sp-gym reproduce: job {msg[1]} failed in a worker:\n{msg[2]}")
+        else:
+            exited += 1
+
+    def relay() -> None:
+        while True:
+            try:
+                handle(inbox.get_nowait())
+            except queue_mod.Empty:
+                return
+
+    def mine(text: str) -> None:
+        progress(text, None)
+        relay()
+
+    procs = [ctx.Process(target=_take_jobs, args=(todo, inbox, str(work), figures),
+                         daemon=True) for _ in range(n_workers)]
+    try:
+        for proc in procs:
+            proc.start()
+        while (job := todo.get()) is not None:
+            results[job] = _run_job(job, str(work), figures, mine)
+            relay()
+        while exited < n_workers:
+            try:
+                handle(inbox.get(timeout=0.2))
+            except queue_mod.Empty:
+                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+                if dead and inbox.empty():
+                    raise RuntimeError(
+                        f"sp-gym reproduce: a worker process died (exit code {dead[0]}) "
+                        f"before finishing; rerun with --workers 1 to run in one process")
+        relay()
+        missing = [job for job in jobs if job not in results]
+        assert not missing, f"jobs {missing} never reported: the job queue lost them"
+        return results
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
+
+
+def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures: bool,
+              workers: int) -> dict[str, Any]:
+    """The experiments of :func:`run`, written into ``work``; returns the summary."""
+    # the arm's certified run (the longest) first, then the toy and the plant: on a cold cache
+    # the first jobs on different workers compile different kernels; then the arm's constants
+    # and its other two filters, which share its kernels
+    order = [j for n in ("arm", "toy", "optimizer") if n in names for j in _JOBS[n][:1]]
+    order += [j for j in _JOBS["arm"][:0:-1] if "arm" in names]
+    bar = _Progress(sum(_lines(j) for j in order))
     t0 = time.perf_counter()
     try:
-        if "toy" in names:
-            toy = ex.toy_experiment(progress=bar)
-            results["toy"] = toy
-            starts = [_sweep_summary(r) for r in toy]
-            summary["toy"] = {
-                "eps": toy[0].eps,
-                "starts": [dict(start=r.params["start"], **s) for r, s in zip(toy, starts)],
-                "min_margin": [s["min_margin"] for s in starts],
-                "safe": [s["safe"] for s in starts],
-                "critical_eps": [s["critical_eps"] for s in starts],
-                "eps_bar": starts[0]["eps_bar"],
-                "V0_nonnegative": [s["V0_nonnegative"] for s in starts],
-                "params": {k: v for k, v in toy[0].params.items() if k != "start"},
-            }
-            for i, r in enumerate(toy):
-                _write_csv(r, work / f"toy_start{i}.csv")
-        if warm is not None:
-            warm.join()
-        if "arm" in names:
-            arm = ex.arm_experiment(progress=bar)
-            results["arm"] = arm
-            summary["arm"] = _sweep_summary(arm)
-            summary["arm"]["comparison"] = {}
-            _write_csv(arm, work / "arm_half_sontag.csv")
-            for m in ("qp", "softplus"):
-                r = ex.arm_experiment(method=m, certify=False, progress=bar)
-                s = _sweep_summary(r)
-                summary["arm"]["comparison"][m] = {k: s[k] for k in (
-                    "eps", "min_margin", "safe", "critical_eps", "min_margin_constraint",
-                    "final_distance_to_target")}
-                _write_csv(r, work / f"arm_{m}.csv")
-        if "optimizer" in names:
-            opt = ex.optimizer_experiment(progress=bar)
-            results["optimizer"] = opt
-            summary["optimizer"] = _sweep_summary(opt)
-            _write_csv(opt, work / "optimizer.csv")
+        results = _run_jobs(order, work, figures, workers, bar)
     finally:
         bar.close()
+    summary: dict[str, Any] = {}
+    if "toy" in names:
+        toy = results[("toy", None)]
+        starts = [_sweep_summary(r) for r in toy]
+        summary["toy"] = {
+            "eps": toy[0].eps,
+            "starts": [dict(start=r.params["start"], **s) for r, s in zip(toy, starts)],
+            "min_margin": [s["min_margin"] for s in starts],
+            "safe": [s["safe"] for s in starts],
+            "critical_eps": [s["critical_eps"] for s in starts],
+            "eps_bar": starts[0]["eps_bar"],
+            "V0_nonnegative": [s["V0_nonnegative"] for s in starts],
+            "params": {k: v for k, v in toy[0].params.items() if k != "start"},
+        }
+        for i, r in enumerate(toy):
+            _write_csv(r, work / f"toy_start{i}.csv")
+    if "arm" in names:
+        arm = results[("arm", "half_sontag")] = ex.certified(results[("arm", "half_sontag")],
+                                                             results[("arm", "constants")])
+        summary["arm"] = _sweep_summary(arm)
+        summary["arm"]["comparison"] = {}
+        _write_csv(arm, work / "arm_half_sontag.csv")
+        for m in ("qp", "softplus"):
+            r = results[("arm", m)]
+            s = _sweep_summary(r)
+            summary["arm"]["comparison"][m] = {k: s[k] for k in (
+                "eps", "min_margin", "safe", "critical_eps", "min_margin_constraint",
+                "final_distance_to_target")}
+            _write_csv(r, work / f"arm_{m}.csv")
+    if "optimizer" in names:
+        summary["optimizer"] = _sweep_summary(results[("optimizer", None)])
+        _write_csv(results[("optimizer", None)], work / "optimizer.csv")
     summary["_meta"] = {"command": f"sp-gym reproduce {which} --out {out}",
                         "seconds": round(time.perf_counter() - t0, 2), "deterministic": True}
     (work / "summary.json").write_text(json.dumps(summary, indent=2, default=_finite) + "\n")
     if figures:
         from sp_gym import plotting
 
-        if "toy" in results:
-            plotting.toy_phase_plane(results["toy"], work / "toy_phase_plane.png")
-        if "arm" in results:
-            plotting.arm_figures(results["arm"], work / "arm.png")
-        if "optimizer" in results:
-            plotting.optimizer_figure(results["optimizer"], work / "optimizer.png")
-        plotting.violation_summary(results, work / "margins_vs_eps.png")
+        plotting.violation_summary(
+            {n: results[_JOBS[n][0]] for n in ("toy", "arm", "optimizer") if n in names},
+            work / "margins_vs_eps.png")
     return summary
 
 

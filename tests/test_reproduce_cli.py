@@ -39,10 +39,11 @@ def _run_cli(argv: list[str]) -> tuple[int, str]:
     return rc, buf.getvalue()
 
 
-def _reproduce(factory: pytest.TempPathFactory, which: str) -> tuple[Path, dict[str, Any], str]:
+def _reproduce(factory: pytest.TempPathFactory, which: str, *options: str
+               ) -> tuple[Path, dict[str, Any], str]:
     """``sp-gym reproduce WHICH`` into a fresh directory: ``(out, summary.json, printed text)``."""
     out = factory.mktemp(which)
-    rc, text = _run_cli(["reproduce", which, "--out", str(out)])
+    rc, text = _run_cli(["reproduce", which, "--out", str(out), *options])
     assert rc == 0
     return out, json.loads((out / "summary.json").read_text()), text
 
@@ -59,7 +60,8 @@ def opt_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, A
 
 @pytest.fixture(scope="module")
 def arm_out(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any], str]:
-    return _reproduce(tmp_path_factory, "arm")
+    # its four jobs on three processes (this one and two spawned), whatever the machine
+    return _reproduce(tmp_path_factory, "arm", "--workers", "3")
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -260,9 +262,38 @@ def test_arm_summary_and_files(arm_out) -> None:
         check_png(out / name)
 
 
+def test_arm_results_do_not_depend_on_the_workers(arm_out, tmp_path: Path) -> None:
+    out, summary, _ = arm_out
+    rc, _ = _run_cli(["reproduce", "arm", "--out", str(tmp_path), "--workers", "1",
+                      "--no-figures"])
+    assert rc == 0
+    one = json.loads((tmp_path / "summary.json").read_text())
+    assert one["arm"] == summary["arm"]  # every number, the certificate's constants included
+    for name in ("arm_half_sontag.csv", "arm_qp.csv", "arm_softplus.csv"):
+        assert (tmp_path / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_a_job_failing_in_a_worker_stops_the_run_with_its_traceback(tmp_path: Path) -> None:
+    lines: list[str] = []
+    # this process takes the toy (the first job); the spawned worker takes the bad one
+    with pytest.raises(RuntimeError, match=r"job \('nope', None\) failed in a worker") as err:
+        reproduce._run_jobs([("toy", None), ("nope", None)], tmp_path, False, 2,
+                            lambda text, when: lines.append(text))
+    assert "ValueError: unknown reproduce job ('nope', None)" in str(err.value)
+    assert "Traceback" in str(err.value)
+    assert lines and all(t.startswith("toy/") for t in lines)  # stopped during the toy
+
+
 # ---------------------------------------------------------------------------------------------
 # options and errors
 # ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("workers", [0, -1, 1.5, True])
+def test_reproduce_rejects_bad_workers(workers, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        reproduce.run("toy", tmp_path / "x", log=lambda _: None, workers=workers)
+    assert not (tmp_path / "x").exists()
 
 
 def test_no_figures(tmp_path: Path) -> None:
