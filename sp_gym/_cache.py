@@ -105,6 +105,33 @@ def normalized_source(source: str) -> str:
     return ast.unparse(_strip_docstrings(ast.parse(source)))
 
 
+def memo_normalized_source(source: str) -> str:
+    """:func:`normalized_source`, memoised on disk like :func:`_facts`
+    (``cache_dir()/sources/<sha256 of source>.py``, headed by that digest; a memo without its
+    header is recomputed): ``ast.unparse`` of a template cost about 45 ms of every warm start.
+    """
+    digest = hashlib.sha256(source.encode()).hexdigest()[:40]
+    header = f"# normalized source {digest} format {CACHE_FORMAT}\n"
+    memo = cache_dir() / "sources" / f"{digest}.py"
+    try:
+        text = memo.read_text()
+        if text.startswith(header):
+            return text[len(header):]
+    except (OSError, ValueError):
+        pass
+    text = normalized_source(source)
+    if cache_writable():
+        try:
+            memo.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=memo.parent, suffix=".tmp")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(header + text)
+            os.replace(tmp, memo)
+        except OSError:
+            pass
+    return text
+
+
 def _docstring_free_dump(tree: ast.AST) -> str:
     return ast.dump(_strip_docstrings(tree), include_attributes=False)
 
@@ -512,11 +539,18 @@ if _caching is not None:
                 return None
 
         def load_overload(self, sig: Any, target_context: Any) -> Any:
-            target_context.refresh()
+            # numba's own load_overload refreshes the target context first: the first time in a
+            # process that imports and installs every implementation numba has (0.4-0.8 s of a
+            # warm start; numba.np.arraymath alone imports scipy.linalg). Machine code loaded
+            # from the cache needs none of them, only the runtime (NRT) it links against; a
+            # compilation refreshes the context itself, and a miss refreshes it here too.
             if not self._enabled:
+                target_context.refresh()
                 return None
+            _init_runtime(target_context)
             data = self._try_load(sig, target_context)
             if data is None:
+                target_context.refresh()
                 self._acquire()
                 data = self._try_load(sig, target_context)  # built meanwhile by another process?
                 if data is None:
@@ -557,6 +591,14 @@ if _caching is not None:
             fd, self._lock_fd = self._lock_fd, None
             if fd is not None:
                 os.close(fd)  # closing the descriptor releases the flock
+
+
+def _init_runtime(target_context: Any) -> None:
+    """Initialise numba's runtime (NRT: allocation, reference counts) for ``target_context``,
+    as ``target_context.refresh()`` does before a compilation; idempotent."""
+    from numba.core.runtime import rtsys
+
+    rtsys.initialize(target_context)
 
 
 def _compiled_already(disp: Any, sig: Any) -> bool:

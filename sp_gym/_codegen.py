@@ -33,7 +33,7 @@ from sp_gym._cache import (
     GENERATED_PREFIX,
     cache_writable,
     dependency_digest,
-    normalized_source,
+    memo_normalized_source,
 )
 from sp_gym._jit import (
     HAVE_NUMBA,
@@ -53,8 +53,9 @@ _FORMAT = 2  # bump when the generated-file layout changes
 def _template_body(template: str) -> str:
     """The template's source after the marker, without docstrings and comments.
 
-    Normalised (:func:`sp_gym._cache.normalized_source`) so that the generated module, whose
-    name is the digest of its source, changes exactly when the template's code does.
+    Normalised (:func:`sp_gym._cache.normalized_source`, memoised on disk) so that the
+    generated module, whose name is the digest of its source, changes exactly when the
+    template's code does.
     """
     spec = importlib.util.find_spec(template)
     if spec is None or spec.origin is None:
@@ -62,7 +63,7 @@ def _template_body(template: str) -> str:
     text = Path(spec.origin).read_text()
     if _MARKER not in text:
         raise ValueError(f"template {template!r} lacks the marker {_MARKER!r}")
-    return normalized_source(text.split(_MARKER, 1)[1]) + "\n"
+    return memo_normalized_source(text.split(_MARKER, 1)[1]) + "\n"
 
 
 @functools.cache

@@ -49,12 +49,17 @@ def user(x):
 '''
 
 OTHER = '''"""Probe: a kernel unrelated to the helper."""
-from sp_gym._jit import njit
+import numpy as np
+
+from sp_gym._jit import njit_alloc
 
 
-@njit
+@njit_alloc
 def other(x):
-    return x - 1.0
+    a = np.empty(2)  # allocates: numba's runtime (NRT) must be up when it is loaded warm
+    a[0] = x
+    a[1] = -1.0
+    return a.sum()
 '''
 
 #: Calls the probe kernels and two toy kernels; prints their values and, per kernel, how often
@@ -78,7 +83,10 @@ kernels = {"user": _probe_user.user, "other": _probe_other.other,
            "cvals": toy.constraint_values, "barrier": toy.barrier}
 stats = {k: [sum(d._cache_misses.values()), sum(d._cache_hits.values())]
          for k, d in kernels.items()}
-print("RESULT " + json.dumps({"values": values, "stats": stats}))
+# whether numba installed all its implementations (needed to compile, not to load a cached
+# kernel; gdb_hook is among the modules only that installation imports)
+refreshed = "numba.misc.gdb_hook" in sys.modules
+print("RESULT " + json.dumps({"values": values, "stats": stats, "refreshed": refreshed}))
 '''
 
 
@@ -138,6 +146,9 @@ def test_warm_start_loads_everything_and_prints_nothing(tmp_path):
     warm, err = _run(tmp_path, env)
     assert _compiled(warm) == set() and warm["values"] == cold["values"]
     assert "sp_gym:" not in err, err
+    # loading machine code needs only numba's runtime, not all its implementations (a warm
+    # start skips importing and installing them: 0.4-0.8 s)
+    assert cold["refreshed"] and not warm["refreshed"]
 
 
 @pytest.mark.parametrize("suffix", [".nbi", ".nbc"])
