@@ -119,7 +119,7 @@ def initial_values(system: SlowFastSystem, feedback: Feedback, y: np.ndarray, a:
     x, z = y[: system.n_x], y[system.n_x:]
     u = np.empty(system.n_u)
     stats = np.zeros(N_STATS)
-    feedback.kernel(x, z, a, system.p, feedback.params.copy(), u, stats)
+    feedback.kernel(x, z, a, system.p_kernel, feedback.params.copy(), u, stats)
     h, _ = system.barrier(x)
     zt = np.array(system.z_eq(x, u), dtype=np.float64)
     lyap = np.ascontiguousarray(system.lyapunov_P, dtype=np.float64)

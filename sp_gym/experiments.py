@@ -209,7 +209,7 @@ def sample_arm_safe_set(n: int, seed: int) -> np.ndarray:
         w2 = rng.uniform(-g * (q2 - prm.q_min[1]), g * (prm.q_max[1] - q2))
         grad = np.empty(4)
         for x in np.column_stack([q1, q2, w1, w2]):
-            if arm.kernels.barrier(x, arm.p, grad) >= 0.0:  # arm.barrier(x)[0], unallocated
+            if arm.kernels.barrier(x, arm.p_kernel, grad) >= 0.0:  # arm.barrier(x)[0], unallocated
                 out.append(x)
                 if len(out) == n:
                     break

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from sp_gym.experiments import SweepResult, toy_feedback
+from sp_gym.safety.composite import feedback_policy
 from sp_gym.systems.arm import ArmSystem
 from sp_gym.systems.toy import ToySystem
 
@@ -46,11 +47,8 @@ def toy_phase_plane(results: list[SweepResult], path: Path) -> Path:
     fb = toy_feedback()
     xs = np.linspace(-1.2 * beta, 1.2 * beta, 241)
     zs = np.linspace(-3.5, 3.5, 281)
-    pol = np.empty_like(xs)
-    u = np.empty(1)
-    for i, x in enumerate(xs):
-        fb.kernel(np.array([x]), np.zeros(1), np.zeros(1), toy.p, fb.params.copy(), u, np.zeros(8))
-        pol[i] = u[0]
+    policy = feedback_policy(toy, fb)
+    pol = np.array([policy(np.array([x]))[0] for x in xs])
     zeq = pol + xs
     X, Z = np.meshgrid(xs, zs)
     V = (beta ** 2 - X ** 2) - 0.5 * (Z - zeq[None, :]) ** 2
@@ -108,7 +106,7 @@ def arm_figures(res: SweepResult, path: Path) -> Path:
     x = np.zeros(4)  # (q1, q2, 0, 0): the constraints at rest
     for (i, j), q1_deg in np.ndenumerate(Q1):
         x[0], x[1] = math.radians(q1_deg), math.radians(Q2[i, j])
-        values(x, arm.p, c)
+        values(x, arm.p_kernel, c)
         worst[i, j] = c.min()
     axes[2].contourf(Q1, Q2, worst, levels=[-1e9, 0.0], colors=["#f4a6a6"])
     axes[2].set_xlabel("q1 (deg)")

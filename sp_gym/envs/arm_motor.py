@@ -220,7 +220,7 @@ class ArmMotorEnv(SlowFastEnv):
         for _ in range(_MAX_START_DRAWS):
             y[0] = rng.uniform(0.0, n1) if n1 > 0 else 0.0
             y[1] = rng.uniform(-n2, n2) if n2 > 0 else 0.0
-            values(y[:4], self.system.p, margins)
+            values(y[:4], self.system.p_kernel, margins)
             if margins.min() >= 0.0:
                 return y
         raise InvalidParameterError(

@@ -57,7 +57,7 @@ def state_safety(system: SlowFastSystem, x: np.ndarray) -> tuple[float, int, flo
     margins = np.empty(system.n_constraints)
     values = system.kernels.constraint_values
     assert values is not None, "completed kernels always have constraint_values"
-    values(x, system.p, margins)
+    values(x, system.p_kernel, margins)
     j = int(np.argmin(margins))
     return float(margins[j]), j, system.barrier(x)[0]
 

@@ -174,7 +174,7 @@ def feedback_policy(system: SlowFastSystem, feedback: Feedback
     ``z = 0`` and ``a = 0``. The returned array is a buffer reused by the next call: copy it to
     keep it.
     """
-    kernel, p = feedback.kernel, system.p
+    kernel, p = feedback.kernel, system.p_kernel
     fp = feedback.params.copy()  # the law's writable copy (scratch past its parameters)
     z, a = np.zeros(system.n_z), np.zeros(system.n_u)
     u, stats = np.empty(system.n_u), np.zeros(N_STATS)
@@ -211,7 +211,7 @@ def estimate_constants(system: SlowFastSystem,
             f"{samples.shape}")
     # the system's kernels on preallocated buffers: the allocating, validating wrappers
     # (system.barrier, system.z_eq, ...) cost more than the kernels at 10^5 calls
-    k, p = system.kernels, system.p
+    k, p = system.kernels, system.p_kernel
     pi = (feedback_policy(system, policy) if isinstance(policy, Feedback) else
           lambda x: np.asarray(policy(x), dtype=np.float64).reshape(n_u))
     grad, zbuf, fbuf = np.empty(n_x), np.empty(n_z), np.empty(n_x)

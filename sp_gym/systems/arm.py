@@ -652,17 +652,17 @@ class ArmSystem(SlowFastSystem):
         their gradients."""
         h = np.empty(self.n_constraints)
         g = np.empty((self.n_constraints, 4))
-        hocbf_values(self._vec(x, 4, "x"), self.p, h, g)
+        hocbf_values(self._vec(x, 4, "x"), self.p_kernel, h, g)
         return h, g
 
     def end_effector(self, q: np.ndarray) -> np.ndarray:
-        return np.array(end_effector(float(q[0]), float(q[1]), self.p))
+        return np.array(end_effector(float(q[0]), float(q[1]), self.p_kernel))
 
     def energy(self, x: np.ndarray) -> float:
-        return float(energy(np.asarray(x, float), self.p))
+        return float(energy(np.asarray(x, float), self.p_kernel))
 
     def pd_voltage(self, x: np.ndarray, q_target: np.ndarray, kp: float = 10.0,
                    kd: float = 4.0) -> np.ndarray:
         out = np.empty(2)
-        pd_voltage(np.asarray(x, float), np.asarray(q_target, float), kp, kd, self.p, out)
+        pd_voltage(np.asarray(x, float), np.asarray(q_target, float), kp, kd, self.p_kernel, out)
         return out

@@ -285,8 +285,14 @@ class SlowFastSystem(ABC):
             raise TypeError(f"{type(self).__name__}: params must have a pack() method returning "
                             f"the float64 parameter vector, got {type(params).__name__}")
         self.params = params
+        #: The packed parameter vector (read-only: the parameters are frozen).
         self.p: np.ndarray = np.ascontiguousarray(params.pack(), dtype=np.float64)
         self.p.setflags(write=False)
+        #: The same numbers, writable, for kernel calls from Python: numba types a read-only
+        #: array apart from a writable one, so ``kernel(x, self.p, ...)`` would compile a second
+        #: specialisation of every kernel it reaches beside the one the steppers call (whose
+        #: ``p`` is a view of their writable context). Kernels never write it; nor should you.
+        self.p_kernel: np.ndarray = self.p.copy()
 
     # -- the constant stiff part -------------------------------------------------------------
     @property
@@ -330,7 +336,7 @@ class SlowFastSystem(ABC):
         out = np.empty(self.n_x)
         self.kernels.slow(
             self._vec(x, self.n_x, "x"), self._vec(z, self.n_z, "z"),
-            self._vec(u, self.n_u, "u"), self.p, out,
+            self._vec(u, self.n_u, "u"), self.p_kernel, out,
         )
         return out
 
@@ -339,14 +345,15 @@ class SlowFastSystem(ABC):
         out = np.empty(self.n_z)
         self.kernels.fast(
             self._vec(z, self.n_z, "z"), self._vec(x, self.n_x, "x"),
-            self._vec(u, self.n_u, "u"), self.p, out,
+            self._vec(u, self.n_u, "u"), self.p_kernel, out,
         )
         return out
 
     def z_eq(self, x: Any, u: Any) -> np.ndarray:
         """The equilibrium function :math:`z^{eq}(x, u)` (Assumption 2)."""
         out = np.empty(self.n_z)
-        self.kernels.z_eq(self._vec(x, self.n_x, "x"), self._vec(u, self.n_u, "u"), self.p, out)
+        self.kernels.z_eq(self._vec(x, self.n_x, "x"), self._vec(u, self.n_u, "u"),
+                          self.p_kernel, out)
         return out
 
     def reduced(self, x: Any, u: Any) -> np.ndarray:
@@ -357,20 +364,20 @@ class SlowFastSystem(ABC):
         """``(f0, G)`` with :math:`f_{rs}(x, u) = f_0(x) + G(x) u`."""
         f0 = np.empty(self.n_x)
         g = np.empty((self.n_x, self.n_u))
-        self.kernels.reduced_affine(self._vec(x, self.n_x, "x"), self.p, f0, g)
+        self.kernels.reduced_affine(self._vec(x, self.n_x, "x"), self.p_kernel, f0, g)
         return f0, g
 
     def constraints(self, x: Any) -> tuple[np.ndarray, np.ndarray]:
         """Values :math:`\\bar h_j(x)` ``(n_c,)`` and gradients ``(n_c, n_x)``."""
         val = np.empty(self.n_constraints)
         grad = np.empty((self.n_constraints, self.n_x))
-        self.kernels.constraints(self._vec(x, self.n_x, "x"), self.p, val, grad)
+        self.kernels.constraints(self._vec(x, self.n_x, "x"), self.p_kernel, val, grad)
         return val, grad
 
     def barrier(self, x: Any) -> tuple[float, np.ndarray]:
         """The default barrier :math:`h(x)` and :math:`\\nabla h(x)`."""
         grad = np.empty(self.n_x)
-        h = self.kernels.barrier(self._vec(x, self.n_x, "x"), self.p, grad)
+        h = self.kernels.barrier(self._vec(x, self.n_x, "x"), self.p_kernel, grad)
         return float(h), grad
 
     def barrier_components(self, x: Any) -> tuple[np.ndarray, np.ndarray]:

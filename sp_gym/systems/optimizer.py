@@ -238,4 +238,4 @@ class PlantOptimizerSystem(SlowFastSystem):
 
     def qp_solution(self, x: float, pi_des: float) -> tuple[float, float]:
         """The exact CBF-QP KKT point ``(u*, lambda*)`` (the ``eps -> 0`` baseline)."""
-        return qp_solution(float(x), float(pi_des), self.p)
+        return qp_solution(float(x), float(pi_des), self.p_kernel)

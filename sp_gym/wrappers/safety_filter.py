@@ -174,7 +174,7 @@ class CBFSafetyFilter(gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray
             check_barrier(barrier, system, base.x)
         if barrier is not None and compiled_barrier:
             grad = np.zeros(system.n_x)
-            barrier(base.x, system.p, grad)  # raises on a wrong signature
+            barrier(base.x, system.p_kernel, grad)  # raises on a wrong signature
         self._filter: CBFFilter | OSQPFilter
         if method == "osqp":
             if barrier is not None:
