@@ -152,3 +152,48 @@ def test_kink_location_only_in_steppers_of_systems_with_modes(env_id, moded):
     assert (namespace["switch"] is not common_mod.always_smooth) is moded
     if not moded:
         assert not namespace["substep"].signatures  # never typed, so never compiled
+
+
+SPECIALISATIONS = r'''
+import json
+import gymnasium as gym
+import numpy as np
+import sp_gym
+from sp_gym import experiments as ex
+from sp_gym.evaluation import simulate
+from sp_gym.systems import arm
+from sp_gym.wrappers import CBFSafetyFilter
+
+env = CBFSafetyFilter(gym.make("sp_gym/ArmMotor-v0"), method="qp")
+env.reset(seed=0)
+env.step(np.zeros(2))
+system, fb = ex.ArmSystem(), ex.arm_feedback()
+simulate(system, 1e-3, fb, np.zeros(6), 0.02, substeps=6, rtol=ex.RTOL, atol=ex.ATOL)
+system.barrier(np.zeros(4))
+system.z_eq(np.zeros(4), np.zeros(2))
+kernels = {"barrier": arm.barrier, "constraint_values": arm.constraint_values,
+           "z_eq": arm.z_eq, "arm_feedback": fb.kernel}
+print("RESULT " + json.dumps({k: len(d.signatures) for k, d in kernels.items()}))
+'''
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="specialisations are numba's")
+def test_python_calls_share_the_steppers_specialisation_of_each_kernel() -> None:
+    """The env's barrier and constraint values, simulate's initial feedback and the system's
+    wrappers call kernels from Python with ``p_kernel`` (writable, as the steppers' ``p``): one
+    compiled specialisation per kernel, not a second one for a read-only ``p``."""
+    import json
+    import subprocess
+    import sys
+
+    from sp_gym.systems import ArmSystem
+
+    system = ArmSystem()
+    assert not system.p.flags.writeable and system.p_kernel.flags.writeable
+    assert np.array_equal(system.p, system.p_kernel)
+    res = subprocess.run([sys.executable, "-c", SPECIALISATIONS], capture_output=True, text=True,
+                         timeout=900, check=False)
+    assert res.returncode == 0, res.stderr
+    line = next(s for s in res.stdout.splitlines() if s.startswith("RESULT "))
+    assert json.loads(line[len("RESULT "):]) == {
+        "barrier": 1, "constraint_values": 1, "z_eq": 1, "arm_feedback": 1}
