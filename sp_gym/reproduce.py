@@ -283,7 +283,9 @@ def _run_jobs(jobs: list[Job], work: Path, figures: bool, workers: int,
                         f"before finishing; rerun with --workers 1 to run in one process")
         relay()
         missing = [job for job in jobs if job not in results]
-        assert not missing, f"jobs {missing} never reported: the job queue lost them"
+        if missing:  # e.g. a result that could not be sent back (pickled) from its worker
+            raise RuntimeError(f"sp-gym reproduce: jobs {missing} finished in a worker without "
+                               "a result; rerun with --workers 1 to run in one process")
         return results
     finally:
         for proc in procs:

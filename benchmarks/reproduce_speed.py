@@ -1,0 +1,110 @@
+"""Where ``sp-gym reproduce``'s time went, and what its two speed-ups give, as ratios.
+
+Run from a checkout with a warm kernel cache: ``python benchmarks/reproduce_speed.py``.
+
+* **Theorem 1's constants of the arm**: :func:`sp_gym.safety.composite.estimate_constants` with
+  the compiled closed loop (``arm_feedback``) against the per-sample algorithm it replaced
+  (:func:`per_sample_reference`: the allocating wrappers and a Python ``CBFFilter`` policy,
+  one spectral norm per sample), on the same samples in this process. Both give the same
+  suprema (to the 15th digit: the compiled filter rounds differently).
+* **the whole command**: ``sp-gym reproduce --workers 1`` (one process, one job after another)
+  against the default (``--workers`` = this machine's CPUs, this process taking jobs too),
+  alternating fresh runs; wall-clock ratios. The output files are the same either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from sp_gym import experiments as ex
+from sp_gym.safety.composite import estimate_constants
+from sp_gym.safety.filters import CBFFilter
+from sp_gym.systems import ArmSystem
+
+
+def per_sample_reference(system: ArmSystem, policy, samples: np.ndarray,
+                         fd_step: float = 1e-6) -> tuple[float, float, float, float]:
+    """``(L_f, L_h, L_rs, L_zeq)`` as ``estimate_constants`` computed them before (no refine)."""
+    n_x, n_z = system.n_x, system.n_z
+    bmat = np.empty((n_x, n_z))
+    lf, lh, lrs, lzeq = [], [], [], []
+    for x in samples:
+        system.kernels.slow_jac_z(x, system.p_kernel, bmat)
+        lf.append(float(np.linalg.norm(bmat, 2)))
+        lh.append(float(np.linalg.norm(system.barrier(x)[1])))
+        lrs.append(float(np.linalg.norm(system.reduced(x, policy(x)))))
+        jac = np.empty((n_z, n_x))
+        for i in range(n_x):
+            e = np.zeros(n_x)
+            e[i] = fd_step
+            jac[:, i] = (system.z_eq(x + e, policy(x + e))
+                         - system.z_eq(x - e, policy(x - e))) / (2 * fd_step)
+        lzeq.append(float(np.linalg.norm(jac, 2)))
+    return max(lf), max(lh), max(lrs), max(lzeq)
+
+
+def constants(n: int, repeats: int) -> None:
+    arm = ArmSystem()
+    samples = ex.sample_arm_safe_set(n, seed=0)
+    flt = CBFFilter(arm, "half_sontag", sigma=0.1)
+    target = np.array([math.pi, 0.0])
+
+    def policy(x: np.ndarray) -> np.ndarray:
+        return flt(x, arm.pd_voltage(x, target, 10.0, 4.0)).u
+
+    fb = ex.arm_feedback()
+    estimate_constants(arm, fb, samples[:10], arm.default_alpha, arm.default_eta)  # load
+    old, new = [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        ref = per_sample_reference(arm, policy, samples)
+        old.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        c = estimate_constants(arm, fb, samples, arm.default_alpha, arm.default_eta)
+        new.append(time.perf_counter() - t)
+    got = (c.L_f, c.L_h, c.L_rs, c.L_zeq)
+    worst = max(abs(a - b) / abs(b) for a, b in zip(got, ref))
+    print(f"arm constants over {n} samples (best of {repeats}): per-sample reference "
+          f"{min(old):.2f} s, estimate_constants {min(new):.2f} s: ratio "
+          f"{min(old) / min(new):.1f}x (largest relative difference {worst:.1e})")
+
+
+def reproduce(repeats: int) -> None:
+    cli = [sys.executable, "-m", "sp_gym.cli", "reproduce"]
+    walls: dict[str, list[float]] = {"--workers 1": [], "default": []}
+    for _ in range(repeats):
+        for label in walls:
+            with tempfile.TemporaryDirectory() as out:
+                extra = label.split() if label != "default" else []
+                t = time.perf_counter()
+                subprocess.run([*cli, "--out", str(Path(out) / "r"), *extra], check=True,
+                               capture_output=True)
+                walls[label].append(time.perf_counter() - t)
+    one, par = walls["--workers 1"], walls["default"]
+    print(f"sp-gym reproduce (warm), {repeats} alternating runs each: --workers 1 "
+          f"{min(one):.1f}-{max(one):.1f} s, default {min(par):.1f}-{max(par):.1f} s: ratio of "
+          f"medians {statistics.median(one) / statistics.median(par):.2f}x")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--samples", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--skip-reproduce", action="store_true")
+    args = ap.parse_args()
+    constants(args.samples, args.repeats)
+    if not args.skip_reproduce:
+        reproduce(args.repeats)
+
+
+if __name__ == "__main__":
+    main()
