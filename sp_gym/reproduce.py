@@ -153,17 +153,17 @@ def _move_into(work: Path, out: Path) -> None:
 #: A job of :func:`run`: ``(experiment, the arm's filter, "constants" or None)``.
 Job = tuple[str, str | None]
 #: The jobs of each experiment.
-_JOBS: dict[str, list[Job]] = {"toy": [("toy", None)],
-         "arm": [("arm", "half_sontag"), ("arm", "qp"), ("arm", "softplus"),
-                 ("arm", "constants")],
-         "optimizer": [("optimizer", None)]}
+_JOBS: dict[str, list[Job]] = {
+    "toy": [("toy", None)],
+    "arm": [("arm", "half_sontag"), ("arm", "qp"), ("arm", "softplus"), ("arm", "constants")],
+    "optimizer": [("optimizer", None)],
+}
 
 
 def _lines(job: Job) -> int:
     """About how many progress lines ``job`` prints (the bar's total)."""
     return {"toy": 2 * (len(ex.TOY_EPS) + 12), "optimizer": len(ex.OPTIMIZER_EPS) + 12,
             "arm": 1 if job[1] == "constants" else len(ex.ARM_EPS) + 13}[job[0]]
-
 
 
 def _run_job(job: Job, work: str, figures: bool, progress: Callable[[str], None]) -> Any:
