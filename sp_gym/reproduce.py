@@ -105,10 +105,10 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
         log: Callable[[str], None] = print, workers: int | None = None) -> dict[str, Any]:
     """Run the experiments; write ``out/summary.json``, one CSV per sweep and the figures.
 
-    The sweeps (the toy, the arm under each of its three filters, the plant) run as separate
-    jobs on ``workers`` processes (default: :func:`default_workers`; ``1`` runs them one after
-    another in this process). Every job is deterministic, so the files do not depend on
-    ``workers``.
+    The sweeps (the toy, the arm under each of its three filters, the plant) and the arm's
+    Theorem 1 constants run as separate jobs on ``workers`` processes (default:
+    :func:`default_workers`; ``1`` runs them one after another in this process). Every job is
+    deterministic, so the files do not depend on ``workers``.
 
     Everything is written into a hidden temporary directory inside ``out`` first and moved into
     ``out`` (one rename per file, ``summary.json`` last) only once every experiment and figure

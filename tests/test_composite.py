@@ -278,3 +278,9 @@ def test_estimate_constants_rejects_samples_of_the_wrong_width() -> None:
     arm = ArmSystem()
     with pytest.raises(InvalidParameterError, match=r"samples must have shape \(n, 4\)"):
         estimate_constants(arm, lambda x: np.zeros(2), np.zeros((5, 3)), 1.0, 0.1)
+
+
+def test_estimate_constants_names_a_policy_of_the_wrong_size() -> None:
+    arm = ArmSystem()
+    with pytest.raises(InvalidParameterError, match=r"policy\(x\) must return 2 inputs"):
+        estimate_constants(arm, lambda x: np.zeros(3), np.zeros((2, 4)), 1.0, 0.1)

@@ -200,8 +200,9 @@ def estimate_constants(system: SlowFastSystem,
     true ones, so a sampled :math:`\\bar\\epsilon` is an estimate, not a certificate.
     ``policy`` is the closed-loop input :math:`\\pi(x)`: a callable ``x -> u``, or a compiled
     :class:`~sp_gym.integrate.Feedback` that ignores ``z`` and ``a`` (evaluated through
-    :func:`feedback_policy`, about 20x faster per sample). :math:`\\nabla z^{eq}_\\pi` is
-    taken by central differences of step ``fd_step``.
+    :func:`feedback_policy`: for the arm 7.5x faster than a Python ``CBFFilter`` policy was,
+    ``benchmarks/reproduce_speed.py``). :math:`\\nabla z^{eq}_\\pi` is taken by central
+    differences of step ``fd_step``.
     """
     samples = np.ascontiguousarray(np.atleast_2d(np.asarray(samples, dtype=np.float64)))
     n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
@@ -212,8 +213,16 @@ def estimate_constants(system: SlowFastSystem,
     # the system's kernels on preallocated buffers: the allocating, validating wrappers
     # (system.barrier, system.z_eq, ...) cost more than the kernels at 10^5 calls
     k, p = system.kernels, system.p_kernel
-    pi = (feedback_policy(system, policy) if isinstance(policy, Feedback) else
-          lambda x: np.asarray(policy(x), dtype=np.float64).reshape(n_u))
+    if isinstance(policy, Feedback):
+        pi = feedback_policy(system, policy)
+    else:
+        def pi(x: np.ndarray) -> np.ndarray:
+            u = np.asarray(policy(x), dtype=np.float64).reshape(-1)
+            if u.shape != (n_u,):
+                raise InvalidParameterError(
+                    f"policy(x) must return {n_u} inputs for {type(system).__name__}, got "
+                    f"shape {np.shape(u)}")
+            return u
     grad, zbuf, fbuf = np.empty(n_x), np.empty(n_z), np.empty(n_x)
     steps = [np.eye(n_x)[i] * fd_step for i in range(n_x)]
 
