@@ -6,9 +6,10 @@ recompiling the stepper costs seconds in every process (every ``SubprocVecEnv`` 
 ``sp-gym`` run). So each combination is written out once as a small generated module, in which
 the chosen kernels are module globals imported by name, into ``$SP_GYM_CACHE_DIR`` (default
 ``~/.cache/sp_gym/kernels``); numba then caches its machine code next to it and later processes
-load it in milliseconds. Where a kernel cannot be imported by name (defined in ``__main__`` or in
-a function) or the cache directory is not writable, the template is executed in memory instead
-(compiled, not cached); without numba it runs as plain Python.
+load it in milliseconds. Where a kernel cannot be imported by name (defined in a function, or in
+the ``__main__`` of ``python -c`` or a notebook) or the cache directory is not writable, the
+template is executed in memory instead (compiled, not cached); without numba it runs as plain
+Python.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from sp_gym._cache import (
     cache_writable,
     dependency_digest,
     memo_normalized_source,
+    module_file,
 )
 from sp_gym._jit import (
     HAVE_NUMBA,
@@ -113,16 +115,46 @@ def resolve(ref: str) -> Any:
 
 
 def reference(obj: Any) -> str | None:
-    """A ``"module:qualname"`` under which ``obj`` can be imported again, else ``None``."""
+    """A ``"module:qualname"`` under which ``obj`` can be imported again in this process, else
+    ``None``.
+
+    Objects of a script's ``__main__`` count where the script is a file (its code keys the
+    generated modules that use them, :func:`sp_gym._cache.module_file`), so that a system
+    written in a script is cached like one imported as a module; not under ``python -c`` or
+    in a notebook. A fresh interpreter cannot import them: see :func:`portable_reference`.
+    """
     func = getattr(obj, "py_func", obj)
     mod, qual = getattr(func, "__module__", None), getattr(func, "__qualname__", None)
-    if not mod or not qual or mod == "__main__" or "<locals>" in qual:
+    if not mod or not qual or "<locals>" in qual:
+        return None
+    if mod == "__main__" and module_file("__main__") is None:
         return None
     ref = f"{mod}:{qual}"
     try:
         return ref if resolve(ref) is obj else None
     except (ImportError, AttributeError):
         return None
+
+
+def portable_reference(obj: Any) -> str | None:
+    """:func:`reference`, where another, fresh interpreter can import it too (a worker of
+    :class:`~sp_gym.envs._parallel.ProcessBatchStepper`): not an object of ``__main__``, nor of
+    a generated module that imports one (its ``USES_MAIN``)."""
+    ref = reference(obj)
+    if ref is None:
+        return None
+    return ref if not _uses_main(ref) else None
+
+
+#: The names of a script run as the main program (``__mp_main__``: re-imported by
+#: ``multiprocessing``'s spawn): no fresh interpreter can import them.
+_MAIN_MODULES = ("__main__", "__mp_main__")
+
+
+def _uses_main(ref: str) -> bool:
+    mod = ref.partition(":")[0]
+    return mod in _MAIN_MODULES or (
+        mod.startswith(PREFIX) and getattr(sys.modules.get(mod), "USES_MAIN", True))
 
 
 def _identity(func: Callable[..., Any]) -> Callable[..., Any]:
@@ -163,6 +195,10 @@ def instantiate(template: str, bindings: Mapping[str, Any], constants: Mapping[s
         ]
         lines += [f"{name} = _resolve({ref!r})" for name, ref in sorted({**refs, **shared}.items())]
         lines += [f"{name} = {value!r}" for name, value in sorted(constants.items())]
+        # whether it imports a script's __main__ (directly or through a generated module)
+        uses_main = any(_uses_main(ref) for ref in (*refs.values(), *shared.values())
+                        if ref is not None)
+        lines.append(f"USES_MAIN = {uses_main!r}")
         source = "\n".join(lines) + "\n" + body
         digest = hashlib.sha256(f"{_FORMAT}\n{source}".encode()).hexdigest()[:20]
         name = f"{PREFIX}{template.rsplit('.', 1)[-1].strip('_')}_{digest}"

@@ -208,6 +208,7 @@ SLOW_TESTS = frozenset({
     "test_kernels.py::test_sincos_is_within_two_ulps_of_libm",
     "test_kernels.py::test_arm_angles_match_extended_precision",
     "test_kernels.py::test_python_calls_share_the_steppers_specialisation_of_each_kernel",
+    "test_custom_system.py::test_a_script_system_in_a_vector_env_with_workers_steps_in_this_process",
     "test_filters.py::test_fused_filter_feedback_equals_the_unfused_one",
     "test_filters.py::test_osqp_random_box_feasible_or_least_violating",
     "test_filters.py::test_osqp_components_and_box_equal_brute_force",

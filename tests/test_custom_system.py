@@ -115,12 +115,61 @@ def test_make_vector_env_with_filter_and_monitor(example) -> None:
     venv.close()
 
 
-@pytest.mark.slow  # a fresh process compiling the example's kernels (in memory: __main__)
-def test_the_example_runs_as_a_script(example) -> None:
-    out = subprocess.run([sys.executable, str(EXAMPLE)], capture_output=True, text=True,
-                         timeout=600, check=True).stdout
+@pytest.mark.slow  # fresh processes compiling the example's kernels (cached, though __main__)
+def test_the_example_runs_as_a_script_and_is_cached_like_a_module(example, tmp_path) -> None:
+    """Run as a script (its module is ``__main__``), the generated stepper, fused and filter
+    kernels are cached too: the second run compiles nothing and says nothing."""
+    import os
+
+    env = {**os.environ, "SP_GYM_CACHE_DIR": str(tmp_path / "cache")}
+    runs = [subprocess.run([sys.executable, str(EXAMPLE)], capture_output=True, text=True,
+                           timeout=600, check=True, env=env) for _ in range(2)]
+    out = runs[0].stdout
     assert "filtered=False: violated the wall: True" in out
     assert "filtered=True: violated the wall: False" in out
+    assert "sp_gym: compiling" in runs[0].stderr
+    assert runs[1].stdout == out and "sp_gym:" not in runs[1].stderr, runs[1].stderr
+    generated = list((tmp_path / "cache").glob("sp_gym_generated_*.py"))
+    assert generated and any("_resolve('__main__:" in f.read_text() for f in generated)
+
+
+SCRIPT_VECTOR = """
+import warnings
+import numpy as np
+from sp_gym import _codegen
+from sp_gym.envs.vector import SlowFastVectorEnv
+from sp_gym.systems.toy import ToySystem
+from sp_gym.integrate import get_stepper, HOLD
+
+# a generated module that imports a script's __main__ is not portable to a fresh interpreter
+stepper = get_stepper(CartSystem(), HOLD)[1]
+assert _codegen.reference(stepper) is not None, "cached in this process"
+assert _codegen.portable_reference(stepper) is None
+assert _codegen.portable_reference(get_stepper(ToySystem(), HOLD)[1]) is not None
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    venv = SlowFastVectorEnv(DCMotorCartEnv, num_envs=4, workers=2)
+    venv.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = venv.step(np.full((4, 1), 12.0, dtype=np.float32))
+venv.close()
+assert np.all(np.isfinite(obs))
+print("VECTOR OK", any("runs in this process" in str(w.message) for w in caught))
+"""
+
+
+def test_a_script_system_in_a_vector_env_with_workers_steps_in_this_process(
+        example, tmp_path) -> None:
+    """A stepper that imports ``__main__`` cannot be imported by the vector env's fresh worker
+    interpreters: it runs in the parent, with the warning, instead of failing."""
+    script = tmp_path / "script_system.py"
+    text = EXAMPLE.read_text().split('if __name__ == "__main__":')[0]
+    script.write_text(text + 'if __name__ == "__main__":\n' + "\n".join(
+        "    " + line for line in SCRIPT_VECTOR.strip().splitlines()) + "\n")
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=600, check=False)
+    assert res.returncode == 0, res.stderr
+    assert "VECTOR OK True" in res.stdout
 
 
 def test_registration_is_one_table(example) -> None:

@@ -206,13 +206,13 @@ class SlowFastVectorEnv(VectorEnv):
             self._lanes = (lanes[0], lane_ok, fallback)
         if self._pool is not None:
             self._pool_bound = False
-            ref = _codegen.reference(batch)
+            ref = _codegen.portable_reference(batch)
             if ref is None:
                 gym.logger.warn(
                     f"SlowFastVectorEnv: the stepper for feedback {feedback.name!r} is not in the "
-                    "kernel cache (a kernel defined in __main__ or a function, or an unwritable "
-                    "cache directory), so worker processes cannot import it: this feedback runs "
-                    "in this process")
+                    "kernel cache or uses a kernel defined in __main__ or in a function (or the "
+                    "cache directory is unwritable), so worker processes cannot import it: this "
+                    "feedback runs in this process")
             else:
                 shared = self._pool.array("CTX", ctx.shape)
                 shared[:] = ctx
@@ -226,7 +226,7 @@ class SlowFastVectorEnv(VectorEnv):
                              (ref, batch, ("Y", "A", "CTX", "fallback", "OUT"))]
                 self._R = None
                 rk = self._reward
-                rk_ref = _codegen.reference(rk[0])
+                rk_ref = _codegen.portable_reference(rk[0])
                 if rk_ref is not None:
                     params = self._pool.array("reward_params", rk[1].shape, whole=True)
                     params[:] = rk[1]
