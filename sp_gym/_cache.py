@@ -120,16 +120,23 @@ def memo_normalized_source(source: str) -> str:
     except (OSError, ValueError):
         pass
     text = normalized_source(source)
-    if cache_writable():
-        try:
-            memo.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=memo.parent, suffix=".tmp")
-            with os.fdopen(fd, "w") as fh:
-                fh.write(header + text)
-            os.replace(tmp, memo)
-        except OSError:
-            pass
+    _write_memo(memo, header + text)
     return text
+
+
+def _write_memo(memo: Path, text: str) -> None:
+    """Write a memo under ``cache_dir()/sources`` atomically (a reader sees all of it or none);
+    nothing where the cache directory is unusable (the memo is only an optimisation)."""
+    if not cache_writable():
+        return
+    try:
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=memo.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, memo)
+    except OSError:
+        pass
 
 
 def _docstring_free_dump(tree: ast.AST) -> str:
@@ -182,15 +189,7 @@ def _facts(path: Path) -> dict[str, Any]:
     except (OSError, ValueError):
         pass
     facts = {"format": CACHE_FORMAT, **_compute_facts(raw, str(path))}
-    if cache_writable():
-        try:
-            memo.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=memo.parent, suffix=".tmp")
-            with os.fdopen(fd, "w") as fh:
-                json.dump(facts, fh)
-            os.replace(tmp, memo)
-        except OSError:
-            pass
+    _write_memo(memo, json.dumps(facts))
     return facts
 
 
