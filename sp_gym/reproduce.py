@@ -160,6 +160,12 @@ _JOBS: dict[str, list[Job]] = {
 }
 
 
+#: The arm's gains and the sampling of C: one setting for its sweeps and for the constants that
+#: certify the half_sontag sweep (computed in a job of their own).
+_ARM_SETTINGS: dict[str, Any] = {"sigma": 0.1, "kp": 10.0, "kd": 4.0, "n_samples": 20000,
+                                 "seed": 0}
+
+
 def _lines(job: Job) -> int:
     """About how many progress lines ``job`` prints (the bar's total)."""
     return {"toy": 2 * (len(ex.TOY_EPS) + 12), "optimizer": len(ex.OPTIMIZER_EPS) + 12,
@@ -175,10 +181,10 @@ def _run_job(job: Job, work: str, figures: bool, progress: Callable[[str], None]
         res: Any = ex.toy_experiment(progress=progress)
     elif name == "arm" and method == "constants":  # the half_sontag run's Theorem 1 constants
         progress("arm: Theorem 1 constants (sampling C)")
-        return ex.arm_constants("half_sontag")
+        return ex.arm_constants("half_sontag", **_ARM_SETTINGS)
     elif name == "arm":
         res = ex.arm_experiment(method=method or "half_sontag", certify=False,
-                                progress=progress)
+                                progress=progress, **_ARM_SETTINGS)
     elif name == "optimizer":
         res = ex.optimizer_experiment(progress=progress)
     else:
