@@ -2,15 +2,19 @@
 
 Run from a checkout: ``python benchmarks/cold_start.py`` (``--envs sp_gym/Toy-v0`` for some,
 ``--repeat 2`` for several cold/warm pairs, ``--kernels 8`` for the slowest kernels of each
-cold start). Every measurement is a fresh Python process that imports sp_gym, makes the env
-(wrapped in ``CBFSafetyFilter(method="qp")`` for the filtered rows), resets it and steps it
-once:
+cold start, with ``--mode foreground``). Every measurement is a fresh Python process that
+imports sp_gym, makes the env (wrapped in ``CBFSafetyFilter(method="qp")`` for the filtered
+rows), resets it and steps it once (**first step**: seconds from the process's start), then
+waits until every kernel is compiled and steps again on the machine code (**compiled**):
 
 * **cold**: with an empty temporary cache directory (``SP_GYM_CACHE_DIR``): every kernel is
-  compiled;
+  compiled. In the default mode (``SP_GYM_COMPILE=background``, :mod:`sp_gym._background`) by
+  a background process while the first steps run uncompiled; with ``--mode foreground`` before
+  the first step;
 * **warm**: a second process on the cache the cold one left: every kernel is loaded.
 
-Per-kernel compile times come from numba's ``numba:compile`` events in the cold process:
+Per-kernel compile times (foreground mode only: in the background mode another process
+compiles) come from numba's ``numba:compile`` events in the cold process:
 ``total`` includes the kernels compiled while compiling this one (its callees), ``self``
 excludes them; inlined helpers (``inline="always"``) compile as part of their callers. The
 machine's load changes wall times by tens of percent (more on a shared 2-core host): repeat,
@@ -64,7 +68,7 @@ def child(env_id: str, filtered: bool) -> None:
     import gymnasium as gym
     import numpy as np
 
-    import sp_gym  # noqa: F401
+    import sp_gym
 
     t1 = time.perf_counter()
     env = gym.make(env_id)
@@ -81,14 +85,21 @@ def child(env_id: str, filtered: bool) -> None:
     t3 = time.perf_counter()
     env.step(np.zeros(env.action_space.shape))
     t4 = time.perf_counter()
+    cpu = time.process_time()
+    # background mode: until every kernel is compiled (by the background process) and the next
+    # step runs the machine code (loaded from the cache)
+    sp_gym.wait_for_kernels()
+    env.step(np.zeros(env.action_space.shape))
+    t5 = time.perf_counter()
     print("RESULT " + json.dumps({"import": t1 - t0, "make": t2 - t1, "reset": t3 - t2,
-                                  "step": t4 - t3, "total": t4 - t0, "cpu": time.process_time(),
-                                  "compiles": compiles}))
+                                  "step": t4 - t3, "total": t4 - t0, "cpu": cpu,
+                                  "compiled": t5 - t0, "compiles": compiles}))
 
 
-def measure(env_id: str, filtered: bool, cache: str) -> dict[str, Any]:
-    """One fresh process with ``SP_GYM_CACHE_DIR=cache``; its RESULT and wall time."""
-    env = {**os.environ, "SP_GYM_CACHE_DIR": cache,
+def measure(env_id: str, filtered: bool, cache: str, mode: str) -> dict[str, Any]:
+    """One fresh process with ``SP_GYM_CACHE_DIR=cache`` and ``SP_GYM_COMPILE=mode``; its
+    RESULT and wall time."""
+    env = {**os.environ, "SP_GYM_CACHE_DIR": cache, "SP_GYM_COMPILE": mode,
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     cmd = [sys.executable, __file__, "--child", env_id] + (["--filtered"] if filtered else [])
     t = time.perf_counter()
@@ -112,6 +123,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="cold/warm pairs per row")
     ap.add_argument("--kernels", type=int, default=6, help="slowest kernels listed per row")
     ap.add_argument("--unfiltered-only", action="store_true")
+    ap.add_argument("--mode", choices=("background", "foreground"), default="background",
+                    help="SP_GYM_COMPILE of the measured processes (foreground: compile before "
+                         "the first call, and per-kernel compile times)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--filtered", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -125,28 +139,30 @@ def main() -> None:
             cold, warm = [], []
             for _ in range(args.repeat):
                 with tempfile.TemporaryDirectory(prefix="sp_gym_cold_") as cache:
-                    cold.append(measure(env_id, filtered, cache))
+                    cold.append(measure(env_id, filtered, cache, args.mode))
                     if "skipped" in cold[-1]:
                         break
-                    warm.append(measure(env_id, filtered, cache))
+                    warm.append(measure(env_id, filtered, cache, args.mode))
             if "skipped" in cold[-1]:
                 print(f"{label}: skipped ({cold[-1]['skipped']})", flush=True)
                 continue
             rows.append((label, cold, warm))
-            print(f"{label}: cold {_range([r['wall'] for r in cold])} s "
-                  f"(cpu {_range([r['cpu'] for r in cold])} s), "
-                  f"warm {_range([r['wall'] for r in warm])} s", flush=True)
+            print(f"{label}: cold first step {_range([r['total'] for r in cold])} s "
+                  f"(cpu {_range([r['cpu'] for r in cold])} s), compiled "
+                  f"{_range([r['compiled'] for r in cold])} s; "
+                  f"warm {_range([r['total'] for r in warm])} s "
+                  f"(process {_range([r['wall'] for r in warm])} s)", flush=True)
             slowest = sorted(cold[-1]["compiles"], key=lambda c: -c["self"])[:args.kernels]
             for c in slowest:
                 print(f"    {c['self']:7.2f} s self ({c['self_cpu']:6.2f} s cpu) "
                       f"{c['total']:7.2f} s total  {c['kernel']}")
-    print("\n| env | cold start (s) | cold, cpu (s) | warm start (s) | cold: compiling (s) |")
-    print("|---|---|---|---|---|")
+    print(f"\nSP_GYM_COMPILE={args.mode}; times from the process's start\n")
+    print("| env | cold: first step (s) | cold: compiled (s) | warm: first step (s) |")
+    print("|---|---|---|---|")
     for label, cold, warm in rows:
-        compiling = [sum(c["self"] for c in r["compiles"]) for r in cold]
-        print(f"| {label} | {_range([r['wall'] for r in cold])} | "
-              f"{_range([r['cpu'] for r in cold])} | "
-              f"{_range([r['wall'] for r in warm])} | {_range(compiling)} |")
+        print(f"| {label} | {_range([r['total'] for r in cold])} | "
+              f"{_range([r['compiled'] for r in cold])} | "
+              f"{_range([r['total'] for r in warm])} |")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ Importing the package registers the environments::
 
 from __future__ import annotations
 
+from sp_gym import _background
 from sp_gym import registry as _registry
 from sp_gym.errors import (
     InvalidActionError,
@@ -20,6 +21,8 @@ from sp_gym.errors import (
 )
 
 __version__ = "0.1.0"
+
+_background.compile_mode()  # a bad SP_GYM_COMPILE is reported at once, naming the choices
 
 _registry.register_builtins()
 #: ``id -> (entry point, vector entry point, max_episode_steps)`` of every registered env: the
@@ -45,6 +48,7 @@ _LAZY = {
     "critical_eps": "sp_gym.evaluation",
     "register_env": "sp_gym.registry", "SlowFastSystem": "sp_gym.systems",
     "SystemKernels": "sp_gym.systems", "SlowFastEnv": "sp_gym.envs",
+    "wait_for_kernels": "sp_gym._background",
 }
 
 

@@ -43,6 +43,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from sp_gym import _background
+
 #: Bump when the layout of cache entries or the meaning of the key changes.
 CACHE_FORMAT = 2
 #: Module-name prefix of the generated kernel modules (see :mod:`sp_gym._codegen`).
@@ -228,9 +230,10 @@ def module_file(modname: str) -> Path | None:
     return None
 
 
-#: Not followed by :func:`module_closure`: the cache machinery itself, whose code never reaches a
+#: Not followed by :func:`module_closure`: the cache machinery itself (and its background compiler,
+#: :mod:`sp_gym._background`), whose code never reaches a
 #: kernel (a change of the key's meaning or the entries' layout bumps ``CACHE_FORMAT``).
-_NOT_DEPENDENCIES = frozenset({f"{_PACKAGE}._cache"})
+_NOT_DEPENDENCIES = frozenset({f"{_PACKAGE}._cache", f"{_PACKAGE}._background"})
 
 
 @functools.cache
@@ -321,6 +324,11 @@ def compile_subject(label: str) -> None:
     """Name what the kernels compiled from now on belong to (``"ArmMotor"``), for the message."""
     global _subject
     _subject = label
+
+
+def current_subject() -> str:
+    """What the kernels compiled now belong to (see :func:`compile_subject`)."""
+    return _subject
 
 
 def _announce(where: str | None = None) -> None:
@@ -556,6 +564,16 @@ if _caching is not None:
                     _announce()
             return data
 
+        def holds(self, sig: Any, target_context: Any) -> bool:
+            """Whether the index names an entry for ``sig`` (loads nothing, takes no lock)."""
+            if not self._enabled:
+                return False
+            try:
+                return self._index_key(sig, target_context.codegen()) in (
+                    self._cache_file._load_index())
+            except Exception:  # noqa: BLE001 - unreadable: load_overload reports and rebuilds
+                return False
+
         def save_overload(self, sig: Any, data: Any) -> None:
             if not self._enabled:
                 return
@@ -630,8 +648,7 @@ def install(disp: Any) -> Any:
     cache: KernelCache | None = None
     uncached = False
 
-    @functools.wraps(compile_)
-    def compile(sig: Any) -> Any:
+    def get_cache() -> KernelCache | None:
         nonlocal cache, uncached
         if cache is None and not uncached:
             if cache_writable():
@@ -643,6 +660,11 @@ def install(disp: Any) -> Any:
                     uncached = True
             else:
                 uncached = True
+        return cache
+
+    @functools.wraps(compile_)
+    def compile(sig: Any) -> Any:
+        cache = get_cache()
         if cache is None:
             if not _compiled_already(disp, sig):
                 _announce_uncached()
@@ -655,5 +677,10 @@ def install(disp: Any) -> Any:
             if cache.depth == 0:
                 cache.release()
 
+    def probe(sig: tuple[Any, ...]) -> bool | None:
+        cache = get_cache()
+        return None if cache is None else cache.holds(sig, disp.targetctx)
+
     disp.compile = compile
+    disp._compile_for_args = _background.hook(disp, disp._compile_for_args, probe)
     return disp

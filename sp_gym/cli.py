@@ -170,8 +170,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the command; bad input (an :class:`UsageError` or sp_gym's errors for an invalid
     parameter, action or argument) prints ``sp-gym: error: ...`` on one line and returns 2,
     like argparse. Anything else (a bug, a solver that cannot be set up) keeps its traceback."""
+    from sp_gym._background import prefer_foreground
     from sp_gym.errors import InvalidActionError, InvalidParameterError, UnknownArgumentError
 
+    prefer_foreground()  # batch commands need the machine code before their first step
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _PASSTHROUGH:
         return _passthrough(argv[0], argv[1:])

@@ -18,6 +18,10 @@ import os
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+# Kernels compile before their first call (sp_gym._background's foreground mode), as in the
+# batch commands: the tests step envs thousands of times, and several count the compilations
+# of their own process. tests/test_background.py tests the default background mode.
+os.environ.setdefault("SP_GYM_COMPILE", "foreground")
 
 import importlib
 import sys

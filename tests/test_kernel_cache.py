@@ -100,7 +100,10 @@ def _make_copy(tmp_path: Path) -> tuple[Path, dict[str, str]]:
     (tmp_path / "probe.py").write_text(SCRIPT)
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("NUMBA_", "SP_GYM_")) and k != "PYTHONPATH"}
-    env.update(PYTHONPATH=str(root), SP_GYM_CACHE_DIR=str(tmp_path / "cache"))
+    # the foreground mode: these tests count the compilations of the process itself (the
+    # background mode is tested in test_background.py)
+    env.update(PYTHONPATH=str(root), SP_GYM_CACHE_DIR=str(tmp_path / "cache"),
+               SP_GYM_COMPILE="foreground")
     return root / "sp_gym", env
 
 

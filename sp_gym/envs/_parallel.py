@@ -353,6 +353,7 @@ class ProcessBatchStepper:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])  # importable from a plain checkout too
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        env["SP_GYM_COMPILE"] = "foreground"  # a worker steps at once: no uncompiled twins
         with Listener(address, family="AF_UNIX", authkey=authkey) as listener:
             listener._listener._socket.settimeout(_START_TIMEOUT)  # type: ignore[attr-defined]
             for _ in range(workers - 1):

@@ -93,9 +93,11 @@ def run_trial(trial: Trial, tdir: Path, node: str | None = None) -> dict[str, An
     The output of both commands goes to ``tdir/trial.log`` (appended). Raises
     :class:`sp_gym.errors.SPGymError` where a command rejects its input.
     """
+    from sp_gym._background import prefer_foreground
     from sp_gym.training import evaluate, train
     from sp_gym.training.common import atomic_write, write_json
 
+    prefer_foreground()  # a trial steps millions of times: the machine code from the start
     tdir.mkdir(parents=True, exist_ok=True)
     check_trial_dir(trial, tdir)
     if is_done(tdir):

@@ -35,7 +35,11 @@ def run_cli(prog: str, run: Callable[[Sequence[str] | None], int],
             argv: Sequence[str] | None = None) -> int:
     """Run a script's ``run(argv)``; bad user input (any :class:`sp_gym.errors.SPGymError`)
     becomes one line ``<prog>: error: <message>`` on stderr and exit status 2 (argparse's
-    convention), without a traceback. argparse's own errors exit 2 by themselves."""
+    convention), without a traceback. argparse's own errors exit 2 by themselves. Kernels are
+    compiled in the foreground (:func:`sp_gym._background.prefer_foreground`)."""
+    from sp_gym._background import prefer_foreground
+
+    prefer_foreground()
     try:
         return run(argv)
     except SPGymError as exc:
