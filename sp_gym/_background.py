@@ -10,7 +10,8 @@ process nor in the disk cache is
 2. run meanwhile as its *pure twin*: the kernel's own Python function, with every kernel it
    calls replaced by that kernel's twin (and numba's stack intrinsics by plain arrays), i.e. the
    code ``SP_GYM_DISABLE_JIT=1`` runs: the same numbers, bit for bit (tested on every built-in
-   env, filtered and not), about 1000x slower;
+   env, filtered and not), tens of times slower (the arm behind ``qp`` under random actions:
+   about 20 ms a step instead of 0.26 ms);
 3. swapped for the compiled machine code at its first call after the background process has
    saved it (loaded from the cache in milliseconds), transparently to the caller.
 

@@ -110,6 +110,7 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
     :func:`default_workers`; ``1`` runs them one after another in this process). Every job is
     deterministic, so the files do not depend on ``workers``.
 
+    Kernels compile in the foreground (:func:`sp_gym._background.prefer_foreground`).
     Everything is written into a hidden temporary directory inside ``out`` first and moved into
     ``out`` (one rename per file, ``summary.json`` last) only once every experiment and figure
     has finished: a run interrupted or failed before then leaves ``out`` as it was (a new
@@ -123,6 +124,9 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
         workers = default_workers()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    from sp_gym._background import prefer_foreground
+
+    prefer_foreground()  # every job needs the machine code from its first step, on every core
     out = Path(out)
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)

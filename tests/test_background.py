@@ -213,6 +213,46 @@ def test_the_twin_of_a_real_kernel_is_bit_identical_and_calls_twins():
         assert g1.tolist() == g2.tolist()
 
 
+def _trajectory(env_id: str, filtered: bool, steps: int = 40) -> list[bytes]:
+    import gymnasium as gym
+
+    from sp_gym.wrappers import CBFSafetyFilter
+
+    env = gym.make(env_id)
+    if filtered:
+        env = CBFSafetyFilter(env, method="qp")
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    record = []
+    for _ in range(steps):
+        obs, reward, term, trunc, info = env.step(rng.uniform(
+            env.action_space.low, env.action_space.high).astype(env.action_space.dtype))
+        record.append(obs.tobytes() + np.float64(reward).tobytes() + info["u"].tobytes()
+                      + np.float64(info["min_margin"]).tobytes())
+        if term or trunc:
+            env.reset()
+    return record
+
+
+@pytest.mark.parametrize("env_id, filtered", [
+    ("sp_gym/Toy-v0", False), ("sp_gym/Toy-v0", True), ("sp_gym/ArmMotor-v0", False),
+    ("sp_gym/ArmMotor-v0", True), ("sp_gym/PlantOptimizer-v0", False)])
+def test_the_stepper_twins_of_the_builtin_envs_are_bit_identical(env_id, filtered, monkeypatch):
+    """Every built-in env, filtered and not: the same trajectory when each step runs the
+    stepper's pure twin (all it calls included: dynamics, constraints, the filter's QP)."""
+    from sp_gym import integrate
+
+    compiled = _trajectory(env_id, filtered)
+    real = integrate.get_stepper
+
+    def twin_stepper(system: Any, feedback: Any) -> Any:
+        step, batch = real(system, feedback)
+        return _background.twin(step), batch
+
+    monkeypatch.setattr(integrate, "get_stepper", twin_stepper)
+    assert _trajectory(env_id, filtered) == compiled
+
+
 def test_only_kernels_that_run_as_python_have_twins():
     import gymnasium as gym
 
