@@ -11,7 +11,9 @@ process nor in the disk cache is
    calls replaced by that kernel's twin (and numba's stack intrinsics by plain arrays), i.e. the
    code ``SP_GYM_DISABLE_JIT=1`` runs: the same numbers, bit for bit (tested on every built-in
    env, filtered and not), tens of times slower (the arm behind ``qp`` under random actions:
-   about 20 ms a step instead of 0.26 ms);
+   about 20 ms a step instead of 0.26 ms). Where plain Python raises but machine code gives inf
+   or NaN (``math.sqrt(-1.0)``), the call's arrays are restored and the call is redone by the
+   machine code, compiled in this process (one warning);
 3. swapped for the compiled machine code at its first call after the background process has
    saved it (loaded from the cache in milliseconds), transparently to the caller.
 
@@ -311,10 +313,45 @@ def hook(disp: Any, compile_for_args: Callable[..., Any],
         if state is None:
             state = _consider(disp, sig, probe)
         if state == _PENDING:
-            return twin(disp)
+            return _guarded(disp, sig)
         return compile_for_args(*args)
 
     return compile_or_twin
+
+
+#: What plain Python raises where machine code gives inf or NaN (``math.sqrt(-1.0)``,
+#: ``math.exp(1e3)``); numba's Python error model raises ``ZeroDivisionError`` itself.
+_PYTHON_ONLY_ERRORS = (OverflowError, ValueError)
+_fallen_back: set[int] = set()
+
+
+def _guarded(disp: Any, sig: tuple[Any, ...]) -> Callable[..., Any]:
+    """The twin of ``disp`` for one call, as the machine code would run it: numpy's
+    floating-point warnings off (compiled code raises none), and where Python raises on a
+    domain or range error, the arrays restored and the call redone by the machine code,
+    compiled here (waiting for the background process if it holds the kernel's lock)."""
+    import numpy as np
+
+    pure = twin(disp)
+
+    def call(*args: Any) -> Any:
+        saved = [(a, a.copy()) for a in args if isinstance(a, np.ndarray) and a.flags.writeable]
+        try:
+            with np.errstate(all="ignore"):
+                return pure(*args)
+        except _PYTHON_ONLY_ERRORS as exc:
+            for array, copy in saved:
+                array[...] = copy
+            if id(disp) not in _fallen_back:
+                _fallen_back.add(id(disp))
+                from sp_gym._cache import _reason, warn
+
+                warn(f"{disp.py_func.__qualname__} uncompiled raised {_reason(exc)} where its "
+                     "machine code gives inf or NaN; compiling it in this process")
+            disp.compile(sig)
+            return disp(*args)
+
+    return call
 
 
 def _consider(disp: Any, sig: tuple[Any, ...],

@@ -27,6 +27,8 @@ pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="background compilation n
 ROOT = Path(__file__).resolve().parents[1]
 
 KERNELS = '''"""Probe kernels in a user file."""
+import math
+
 import numba
 import numpy as np
 
@@ -45,6 +47,13 @@ def kernel(x, out):
         out[i] = helper(x[i]) ** 0.5 / (1.0 + x[i] * x[i])
         total += out[i]
     return total
+
+
+@njit
+def domain(x, out):
+    out[0] += 1.0              # once per call: twice if the arrays were not restored
+    out[1] = math.sqrt(x[0])   # plain Python raises for x[0] < 0; machine code gives NaN
+    return out[1]
 
 
 @njit
@@ -187,6 +196,36 @@ def test_a_forked_child_gets_its_kernels_compiled_too(tmp_path):
     assert child == {"value": total, "done": True, "again": total, "signatures": 1}
     line = next(s for s in proc.stdout.splitlines() if s.startswith("RESULT "))
     assert json.loads(line[len("RESULT "):]) == {"first": total, "done": True}
+
+
+DOMAIN_SCRIPT = '''
+import json, math
+import numpy as np
+import sp_gym
+import labk
+out = np.full(2, 7.0)
+value = labk.domain(np.array([-1.0]), out)
+print("RESULT " + json.dumps({"nan": math.isnan(value), "out0": out[0],
+                              "out1_nan": math.isnan(out[1]),
+                              "signatures": len(labk.domain.signatures),
+                              "done": sp_gym.wait_for_kernels(timeout=300)}))
+'''
+
+
+def test_a_python_only_error_of_the_twin_is_redone_by_the_machine_code(tmp_path):
+    (tmp_path / "labk.py").write_text(KERNELS)
+    (tmp_path / "domain_probe.py").write_text(DOMAIN_SCRIPT)
+    proc = subprocess.run([sys.executable, "domain_probe.py"], cwd=tmp_path,
+                          env=_env(tmp_path, "background"), capture_output=True, text=True,
+                          timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr
+    line = next(s for s in proc.stdout.splitlines() if s.startswith("RESULT "))
+    # the machine code's answer (NaN), on the restored arrays (7 + 1: incremented once),
+    # compiled here at once instead of a crash
+    assert json.loads(line[len("RESULT "):]) == {"nan": True, "out0": 8.0, "out1_nan": True,
+                                                 "signatures": 1, "done": True}
+    assert "domain uncompiled raised ValueError: math domain error where its machine code " \
+           "gives inf or NaN; compiling it in this process" in proc.stderr
 
 
 def test_a_bad_mode_is_an_error_naming_the_value_and_the_choices(tmp_path):

@@ -363,8 +363,11 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
     """SIGINT to the command's process group (a terminal's Ctrl-C) after a trial's second
     checkpoint: exit 130 with one message, no process of the command's session left (its local
     Ray included); the same command again finishes the trial from its checkpoint."""
+    # 4x the tiny budget: training at about 1000 steps/s on a warm cache otherwise ends within
+    # 2 s of its second checkpoint, a window a poller starved by a loaded host can miss (seen in
+    # CI: the trial finished before the signal)
     study = write_study(tmp_path / "s.yaml", {**TINY, "seeds": [0], "train": {
-        **TINY["train"], "filter": ["qp"]}})
+        **TINY["train"], "filter": ["qp"], "timesteps": 4 * STEPS}})
     out = tmp_path / "out"
     cmd = sp_gym_cmd("study", "run", str(study), "--out", str(out))
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
