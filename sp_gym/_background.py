@@ -196,8 +196,10 @@ def _start_worker() -> subprocess.Popen[bytes]:
 
     env = {**os.environ, MODE_ENV: "foreground", "SP_GYM_CACHE_DIR": str(cache_dir()),
            "PYTHONPATH": os.pathsep.join(p or os.getcwd() for p in sys.path)}
-    # (not ``-m sp_gym._background``: run as __main__ beside its imported copy, the module made
-    # every compilation 40% slower, 13 s of it system time)
+    # (not ``-m sp_gym._background``: runpy's two more frames under the compilation made the
+    # toy's stepper compile in 46-52 s instead of 29 s, 1.07M page faults against 0.13M:
+    # CPython 3.11 maps and unmaps a 16 KiB chunk of its frame stack each time a recursion
+    # crosses a chunk's edge, and numba's deep copies of its IR recurse across one there)
     proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
         [sys.executable, "-c", "from sp_gym._background import _serve; _serve()"],
         stdin=subprocess.PIPE,
