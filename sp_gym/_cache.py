@@ -230,9 +230,9 @@ def module_file(modname: str) -> Path | None:
     return None
 
 
-#: Not followed by :func:`module_closure`: the cache machinery itself (and its background compiler,
-#: :mod:`sp_gym._background`), whose code never reaches a
-#: kernel (a change of the key's meaning or the entries' layout bumps ``CACHE_FORMAT``).
+#: Not followed by :func:`module_closure`: the cache machinery itself and its background compiler
+#: (:mod:`sp_gym._background`), whose code never reaches a kernel (a change of the key's meaning
+#: or the entries' layout bumps ``CACHE_FORMAT``).
 _NOT_DEPENDENCIES = frozenset({f"{_PACKAGE}._cache", f"{_PACKAGE}._background"})
 
 
