@@ -26,6 +26,9 @@ decorators of :mod:`sp_gym._jit`):
   kernel once; the others load the result.
 * **Messages.** The first compilation of a process for a given subject (set by the envs and
   wrappers with :func:`compile_subject`) prints one line on stderr.
+* **Background.** :func:`install` also hands each dispatcher's calls without machine code to
+  :mod:`sp_gym._background`, which in its default mode runs a cold kernel uncompiled while
+  another process compiles it into this cache.
 """
 
 from __future__ import annotations
