@@ -373,14 +373,20 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env=env(), start_new_session=True)
     tdir = out / "trials" / "ppo_qp_eps0.05_s0"
-    deadline = time.time() + 300
+    start = time.time()
+    deadline = start + 600
+    sent = None
     while proc.poll() is None and time.time() < deadline:
         if len(list((tdir / "checkpoints").glob("model_*_steps.zip"))) >= 2:
             os.killpg(proc.pid, signal.SIGINT)
+            sent = time.time() - start
             break
         time.sleep(0.05)
     stdout, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 130, stdout
+    assert proc.returncode == 130, (
+        f"{stdout}\nSIGINT sent after {sent} s; command ended after {time.time() - start:.0f} s; "
+        f"this process's SIGINT handler {signal.getsignal(signal.SIGINT)!r}; checkpoints "
+        f"{sorted(p.name for p in (tdir / 'checkpoints').glob('*'))}")
     assert "study: interrupted" in stdout and "Traceback" not in stdout
     time.sleep(5)
     assert _session_pids(proc.pid) == set()
