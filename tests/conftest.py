@@ -42,6 +42,24 @@ except ImportError:  # pragma: no cover - depends on how pytest puts tests/ on s
 import sp_gym
 from sp_gym import registry
 
+
+@pytest.fixture(autouse=True)
+def _sigint_unchanged(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A test must leave the process's SIGINT handler as it found it: an ignored SIGINT is
+    inherited by every command a later test starts (the Ctrl-C tests then see no interrupt).
+    One that does not is named in a warning, and the handler is put back."""
+    import signal
+    import warnings
+
+    before = signal.getsignal(signal.SIGINT)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not before:
+        signal.signal(signal.SIGINT, before)
+        warnings.warn(f"{request.node.nodeid} left SIGINT's handler {after!r} (was {before!r}); "
+                      "restored", stacklevel=1)
+
+
 #: The built-in env ids (from the registry).
 BUILTIN_IDS: tuple[str, ...] = tuple(i for i, e in registry.ENVS.items() if e.builtin)
 #: The id the worked example registers (``examples/dc_motor_cart.py``; a test checks it).

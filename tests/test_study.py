@@ -370,8 +370,12 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
         **TINY["train"], "filter": ["qp"], "timesteps": 4 * STEPS}})
     out = tmp_path / "out"
     cmd = sp_gym_cmd("study", "run", str(study), "--out", str(out))
+    # SIGINT at its default in the command, as a shell gives it: an ignored SIGINT is inherited
+    # through exec, and this test process's was found ignored in cold CI runs (conftest.py's
+    # _sigint_unchanged names the test that leaves it so)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=env(), start_new_session=True)
+                            env=env(), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     tdir = out / "trials" / "ppo_qp_eps0.05_s0"
     start = time.time()
     deadline = start + 600
