@@ -101,9 +101,11 @@ def _env(tmp_path: Path, mode: str | None) -> dict[str, str]:
     return env
 
 
-def _run(tmp_path: Path, mode: str | None, *args: str) -> tuple[dict[str, Any], str]:
+def _run(tmp_path: Path, mode: str | None, *args: str,
+         script: str = SCRIPT) -> tuple[dict[str, Any], str]:
+    """Run ``script`` beside ``labk.py`` in a fresh interpreter; its RESULT line and stderr."""
     (tmp_path / "labk.py").write_text(KERNELS)
-    (tmp_path / "probe.py").write_text(SCRIPT)
+    (tmp_path / "probe.py").write_text(script)
     proc = subprocess.run([sys.executable, str(tmp_path / "probe.py"), *args], cwd=tmp_path,
                           env=_env(tmp_path, mode), capture_output=True, text=True, timeout=600,
                           check=False)
@@ -185,17 +187,11 @@ print("RESULT " + json.dumps({"first": parent_first, "done": sp_gym.wait_for_ker
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_a_forked_child_gets_its_kernels_compiled_too(tmp_path):
-    (tmp_path / "labk.py").write_text(KERNELS)
-    (tmp_path / "fork_probe.py").write_text(FORK_SCRIPT)
-    proc = subprocess.run([sys.executable, "fork_probe.py"], cwd=tmp_path,
-                          env=_env(tmp_path, "background"), capture_output=True, text=True,
-                          timeout=600, check=False)
-    assert proc.returncode == 0, proc.stderr
+    parent, _ = _run(tmp_path, "background", script=FORK_SCRIPT)
     total, _ = _reference()
     child = json.loads((tmp_path / "child.json").read_text())
     assert child == {"value": total, "done": True, "again": total, "signatures": 1}
-    line = next(s for s in proc.stdout.splitlines() if s.startswith("RESULT "))
-    assert json.loads(line[len("RESULT "):]) == {"first": total, "done": True}
+    assert parent == {"first": total, "done": True}
 
 
 DOMAIN_SCRIPT = '''
@@ -213,19 +209,12 @@ print("RESULT " + json.dumps({"nan": math.isnan(value), "out0": out[0],
 
 
 def test_a_python_only_error_of_the_twin_is_redone_by_the_machine_code(tmp_path):
-    (tmp_path / "labk.py").write_text(KERNELS)
-    (tmp_path / "domain_probe.py").write_text(DOMAIN_SCRIPT)
-    proc = subprocess.run([sys.executable, "domain_probe.py"], cwd=tmp_path,
-                          env=_env(tmp_path, "background"), capture_output=True, text=True,
-                          timeout=600, check=False)
-    assert proc.returncode == 0, proc.stderr
-    line = next(s for s in proc.stdout.splitlines() if s.startswith("RESULT "))
+    result, err = _run(tmp_path, "background", script=DOMAIN_SCRIPT)
     # the machine code's answer (NaN), on the restored arrays (7 + 1: incremented once),
     # compiled here at once instead of a crash
-    assert json.loads(line[len("RESULT "):]) == {"nan": True, "out0": 8.0, "out1_nan": True,
-                                                 "signatures": 1, "done": True}
+    assert result == {"nan": True, "out0": 8.0, "out1_nan": True, "signatures": 1, "done": True}
     assert "domain uncompiled raised ValueError: math domain error where its machine code " \
-           "gives inf or NaN; compiling it in this process" in proc.stderr
+           "gives inf or NaN; compiling it in this process" in err
 
 
 def test_a_bad_mode_is_an_error_naming_the_value_and_the_choices(tmp_path):
