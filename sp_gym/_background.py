@@ -175,8 +175,8 @@ _PENDING, _READY, _FAILED = "pending", "ready", "failed"
 
 _lock = threading.Condition()
 _jobs: dict[tuple[int, Any], str] = {}
-_job_keys: dict[int, tuple[int, Any]] = {}
-_holding: list[Any] = []  # the dispatchers with jobs (their ids key _jobs)
+#: Job number -> (dispatcher, its key in _jobs); holding the dispatcher keeps its id valid.
+_queued: list[tuple[Any, tuple[int, Any]]] = []
 _worker: subprocess.Popen[bytes] | None = None
 _announced: set[str] = set()
 
@@ -213,16 +213,16 @@ def _read_replies(proc: subprocess.Popen[bytes]) -> None:
     assert proc.stdout is not None
     for raw in proc.stdout:
         status, number, reason = (raw.decode().strip().split(" ", 2) + ["", ""])[:3]
-        key = _job_keys.get(int(number)) if number.isdigit() else None
-        if key is None:
+        if not number.isdigit() or int(number) >= len(_queued):
             continue
+        disp, key = _queued[int(number)]
         with _lock:
             _jobs[key] = _READY if status == "ok" else _FAILED
             _lock.notify_all()
         if status != "ok":
             from sp_gym._cache import warn
 
-            name = _holding[int(number)].py_func.__qualname__
+            name = disp.py_func.__qualname__
             warn(f"background compilation of {name} failed ({reason or 'no reason given'}); "
                  "compiling it in this process at its next call")
     proc.wait()
@@ -250,7 +250,7 @@ def _submit(disp: Any, sig: tuple[Any, ...], ref: str, subject: str) -> bool:
     except Exception:  # noqa: BLE001 - an argument type numba cannot pickle: compile here
         return False
     with _lock:
-        number = len(_job_keys)
+        number = len(_queued)
         try:
             if _worker is None:
                 _worker = _start_worker()
@@ -259,9 +259,8 @@ def _submit(disp: Any, sig: tuple[Any, ...], ref: str, subject: str) -> bool:
             _worker.stdin.flush()
         except OSError:
             return False
-        _job_keys[number] = key
+        _queued.append((disp, key))
         _jobs[key] = _PENDING
-        _holding.append(disp)
     _announce(subject)
     return True
 
@@ -274,8 +273,7 @@ def _forget_after_fork() -> None:
     _lock = threading.Condition()
     _worker = None
     _jobs.clear()
-    _job_keys.clear()
-    _holding.clear()
+    _queued.clear()
 
 
 os.register_at_fork(after_in_child=_forget_after_fork)
