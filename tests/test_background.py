@@ -123,6 +123,7 @@ def _reference() -> tuple[float, list[float]]:
     return total, out.tolist()
 
 
+@pytest.mark.slow  # fresh processes and a background compiler (3-7 s)
 def test_default_mode_runs_the_twin_then_loads_what_the_background_compiled(tmp_path):
     cold, err = _run(tmp_path, None)  # unset: the default, background
     total, out = _reference()
@@ -154,6 +155,7 @@ def test_foreground_mode_compiles_before_the_first_call(tmp_path):
     assert "compiling sp_gym kernels (once; cached in" in err
 
 
+@pytest.mark.slow  # fresh processes and a background compiler (3-7 s)
 def test_a_dead_background_process_warns_and_compiles_here(tmp_path):
     result, err = _run(tmp_path, "background", "broken-worker")
     assert result["first"] == list(_reference())  # the twin ran meanwhile
@@ -185,6 +187,7 @@ print("RESULT " + json.dumps({"first": parent_first, "done": sp_gym.wait_for_ker
 '''
 
 
+@pytest.mark.slow  # fresh processes and a background compiler (3-7 s)
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_a_forked_child_gets_its_kernels_compiled_too(tmp_path):
     parent, _ = _run(tmp_path, "background", script=FORK_SCRIPT)
@@ -208,6 +211,7 @@ print("RESULT " + json.dumps({"nan": math.isnan(value), "out0": out[0],
 '''
 
 
+@pytest.mark.slow  # fresh processes and a background compiler (3-7 s)
 def test_a_python_only_error_of_the_twin_is_redone_by_the_machine_code(tmp_path):
     result, err = _run(tmp_path, "background", script=DOMAIN_SCRIPT)
     # the machine code's answer (NaN), on the restored arrays (7 + 1: incremented once),

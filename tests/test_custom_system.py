@@ -65,7 +65,10 @@ def _rhs_reduced(v_in: float):
     return f
 
 
-@pytest.mark.parametrize("eps", [0.1, 0.01, 1e-3, 0.0])
+# the stiff cases (5-8 s each: the Radau reference at 1e-10) are slow; 0.1 and 0.0 stay in the
+# quick loop
+@pytest.mark.parametrize("eps", [0.1, pytest.param(0.01, marks=pytest.mark.slow),
+                                 pytest.param(1e-3, marks=pytest.mark.slow), 0.0])
 def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
     """1 s of a voltage held for 50 ms pieces, from a moving start with a current off
     equilibrium: the env's state at every piece boundary within 1e-6 relative."""
