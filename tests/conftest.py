@@ -25,12 +25,6 @@ os.environ.setdefault("SP_GYM_COMPILE", "foreground")
 
 import importlib
 import sys
-
-# pytest keeps its assertion-rewritten test modules as .pyc files in tests/__pycache__ unless
-# bytecode writing is off. With PYTHONDONTWRITEBYTECODE=1 (set on this project's machines) every
-# run, and every xdist worker of a run, parsed and rewrote all test files again: about 4 s of
-# each worker's 12 s collection. pytest reads the flag per module, after this conftest.
-sys.dont_write_bytecode = False
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +41,12 @@ except ImportError:  # pragma: no cover - depends on how pytest puts tests/ on s
 
 import sp_gym
 from sp_gym import registry
+
+# pytest keeps its assertion-rewritten test modules as .pyc files in tests/__pycache__ unless
+# bytecode writing is off. With PYTHONDONTWRITEBYTECODE=1 (set on this project's machines) every
+# run, and every xdist worker of a run, parsed and rewrote all test files again: about 4 s of
+# each worker's 12 s collection. pytest reads the flag per module, after this conftest.
+sys.dont_write_bytecode = False
 
 
 @pytest.fixture(autouse=True)
