@@ -67,13 +67,19 @@ class Trajectory:
 def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: ArrayLike,
              horizon: float, dt: float = 0.01, substeps: int = 4,
              action: ArrayLike | None = None, rtol: float = DEFAULT_RTOL,
-             atol: float = DEFAULT_ATOL) -> Trajectory:
+             atol: float = DEFAULT_ATOL, stop_below: float | None = None) -> Trajectory:
     """Run the closed loop ``u = feedback(x, z, action)`` of the *full* system for ``horizon``.
 
     ``eps = 0`` runs the reduced model. ``action`` (default zeros) is held constant; the
     feedback law is evaluated at every integrator stage, with adaptive sub-steps of tolerance
     ``rtol``/``atol``.
+
+    ``stop_below`` ends the run after the first step whose smallest constraint margin is below
+    it (the trajectory then ends there, shorter than ``horizon``): ``stop_below=-tol`` answers
+    "does this run violate?" (``not safe(tol)``) exactly as the whole run would, sooner.
     """
+    if stop_below is not None and not math.isfinite(stop_below):
+        raise ValueError(f"simulate: stop_below must be finite or None, got {stop_below!r}")
     it = Integrator(system, eps, dt, substeps, feedback, rtol=rtol, atol=atol)
     it.y[:] = np.asarray(y0, dtype=np.float64)
     a = np.zeros(system.n_u) if action is None else np.asarray(action, dtype=np.float64)
@@ -105,6 +111,8 @@ def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: ArrayLi
         hs[k + 1] = out[OUT_H]
         vs[k + 1] = out[OUT_V]
         done = k + 1
+        if stop_below is not None and margin[k] < stop_below:
+            break
     m = done
     return Trajectory(t[: m + 1], ys[: m + 1], us[: m + 1], margin[:m], argmin[:m], hs[: m + 1],
                       vs[: m + 1], finite)

@@ -31,6 +31,10 @@ from sp_gym.systems.optimizer import PlantOptimizerSystem
 from sp_gym.systems.toy import ToySystem, sine_nominal
 
 Progress = Callable[[str], None]
+#: One closed-loop run of a sweep at ``eps``: ``run(eps, stop_below)``, where ``stop_below``
+#: (``None``: the whole horizon) is :func:`simulate`'s: the bisections only ask whether a run
+#: violates, and stop at its first violating step.
+Run = Callable[[float, float | None], Trajectory]
 
 #: Tolerances of the adaptive sub-steps for the experiments. The filtered closed loops are stiff
 #: and sensitive where constraints compete; at these tolerances the trajectories agree with
@@ -107,19 +111,19 @@ def _noop(_: str) -> None:
     pass
 
 
-def _sweep(name: str, eps_grid: Iterable[float], run: Callable[[float], Trajectory],
-           progress: Progress, rtol: float, tol: float
+def _sweep(name: str, eps_grid: Iterable[float], run: Run, progress: Progress, rtol: float,
+           tol: float
            ) -> tuple[list[float], list[Trajectory], CriticalEps]:
     eps = [float(e) for e in eps_grid]
     runs = []
     for e in eps:
         progress(f"{name} eps={e:.4g}")
-        runs.append(run(e))
+        runs.append(run(e, None))
     flags = [not r.safe(tol) for r in runs]
 
     def violates(e: float) -> bool:
         progress(f"{name} bisection eps={e:.5g}")
-        return not run(e).safe(tol)
+        return not run(e, -tol).safe(tol)
 
     return eps, runs, critical_eps(violates, eps, flags, rtol=rtol)
 
@@ -147,8 +151,9 @@ def arm_experiment(method: str = "half_sontag", sigma: float = 0.1,
     fb = arm_feedback(method, sigma, kp, kd)
     y0 = np.zeros(6)
 
-    def run(e: float) -> Trajectory:
-        return simulate(arm, e, fb, y0, horizon, substeps=6, rtol=RTOL, atol=ATOL)
+    def run(e: float, stop_below: float | None) -> Trajectory:
+        return simulate(arm, e, fb, y0, horizon, substeps=6, rtol=RTOL, atol=ATOL,
+                        stop_below=stop_below)
 
     eps, runs, crit = _sweep(f"arm/{method}", eps_grid, run, progress, rtol, tol)
     progress("arm: reduced model")
@@ -243,8 +248,9 @@ def optimizer_experiment(eps_grid: Iterable[float] = OPTIMIZER_EPS, horizon: flo
     y0 = np.array([x0, pi_des, 0.0])
     a = np.array([pi_des])
 
-    def run(e: float) -> Trajectory:
-        return simulate(plant, e, HOLD, y0, horizon, substeps=2, action=a)
+    def run(e: float, stop_below: float | None) -> Trajectory:
+        return simulate(plant, e, HOLD, y0, horizon, substeps=2, action=a,
+                        stop_below=stop_below)
 
     eps, runs, crit = _sweep("optimizer", eps_grid, run, progress, rtol, tol)
     progress("optimizer: exact CBF-QP")
@@ -312,8 +318,9 @@ def toy_experiment(eps_grid: Iterable[float] = TOY_EPS,
     for i, (x0, z0) in enumerate(starts):
         y0 = np.array([x0, z0])
 
-        def run(e: float, y0: np.ndarray = y0) -> Trajectory:
-            return simulate(toy, e, fb, y0, horizon, substeps=2, rtol=RTOL, atol=ATOL)
+        def run(e: float, stop_below: float | None, y0: np.ndarray = y0) -> Trajectory:
+            return simulate(toy, e, fb, y0, horizon, substeps=2, rtol=RTOL, atol=ATOL,
+                            stop_below=stop_below)
 
         grid = [float(e) for e in eps_grid]
         eps, runs, crit = _sweep(f"toy/start{i}", grid, run, progress, rtol, tol)
@@ -321,10 +328,10 @@ def toy_experiment(eps_grid: Iterable[float] = TOY_EPS,
             e = grid[-1]
             while e < bisect_max and crit.value is None:
                 e *= 2.0
-                r = run(e)
+                r = run(e, -tol)
                 if not r.safe(tol):
-                    def violates(v: float, run: Callable[[float], Trajectory] = run) -> bool:
-                        return not run(v).safe(tol)
+                    def violates(v: float, run: Run = run) -> bool:
+                        return not run(v, -tol).safe(tol)
                     crit = critical_eps(violates, [e / 2.0, e], [False, True], rtol=rtol)
         base = simulate(toy, 0.0, fb, y0, horizon, substeps=2, rtol=RTOL, atol=ATOL)
         results.append(SweepResult(

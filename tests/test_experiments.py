@@ -186,6 +186,25 @@ def test_toy_sweep_trend_and_baseline(toy_results) -> None:
             assert tr.safe(TOL) == expect_safe
 
 
+@pytest.mark.parametrize("eps", [0.01, 3.0])  # safe, violating (from start 0)
+def test_stop_below_ends_a_violating_run_at_its_first_violation(eps: float) -> None:
+    """The bisections' early stop: the same answer to "does it violate?" as the whole run, the
+    same samples up to the first violating step, nothing after it."""
+    args = (ToySystem(), eps, ex.toy_feedback(), TOY_STARTS[0], 20.0)
+    full = simulate(*args, substeps=2)
+    cut = simulate(*args, substeps=2, stop_below=-TOL)
+    assert cut.safe(TOL) == full.safe(TOL) == (eps == 0.01)
+    bad = np.flatnonzero(full.margin < -TOL)
+    k = len(full.margin) if bad.size == 0 else int(bad[0]) + 1  # steps until the stop
+    assert len(cut.margin) == k and len(cut.t) == k + 1
+    assert (eps == 3.0) == (k < len(full.margin))
+    for field in ("t", "y", "u", "margin", "argmin", "h", "V"):
+        np.testing.assert_array_equal(getattr(cut, field), getattr(full, field)[: len(
+            getattr(cut, field))])
+    with pytest.raises(ValueError, match="stop_below must be finite"):
+        simulate(*args, stop_below=float("nan"))
+
+
 def test_toy_bracket_extended_by_doubling(toy_results) -> None:
     """No grid value violates: the bracket is doubled upwards from the last grid value (0.1 ->
     0.2 safe -> 0.4 violating) and bisected; it finds the same critical eps as the paper's grid."""
