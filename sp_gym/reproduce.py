@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -176,11 +177,41 @@ def _lines(job: Job) -> int:
             "arm": 1 if job[1] == "constants" else len(ex.ARM_EPS) + 13}[job[0]]
 
 
-def _run_job(job: Job, work: str, figures: bool, progress: Callable[[str], None]) -> Any:
-    """One sweep, and the figure drawn from it alone: the toy's, the arm's (its certified
-    ``half_sontag`` run) or the plant's."""
+@dataclasses.dataclass(frozen=True)
+class _Dependent:
+    """A job that needs the results of others: queued, with ``payload(results)`` built in the
+    parent, once every job in ``needs`` has finished, for whichever process is free then."""
+
+    job: Job
+    needs: tuple[Job, ...]
+    payload: Callable[[dict[Job, Any]], Any]
+
+
+#: The figures: ``("figure", name)`` jobs (:class:`_Dependent`), drawn from ``payload``, the
+#: results of the jobs they need.
+_FIGURES: dict[str, tuple[str, Callable[[Any, Path], Any]]] = {
+    "toy": ("toy_phase_plane.png", lambda res, path: _plotting().toy_phase_plane(res, path)),
+    "arm": ("arm.png", lambda res, path: _plotting().arm_figures(res, path)),
+    "optimizer": ("optimizer.png", lambda res, path: _plotting().optimizer_figure(res, path)),
+    "margins": ("margins_vs_eps.png", lambda res, path: _plotting().violation_summary(res, path)),
+}
+
+
+def _plotting() -> Any:
+    from sp_gym import plotting
+
+    return plotting
+
+
+def _run_job(job: Job, work: str, progress: Callable[[str], None], payload: Any = None) -> Any:
+    """One sweep (its result), the arm's Theorem 1 constants, or a figure (``("figure",
+    name)``, drawn from ``payload``; returns ``None``)."""
     name, method = job
     path = Path(work)
+    if name == "figure":
+        file, draw = _FIGURES[str(method)]
+        draw(payload, path / file)
+        return None
     if name == "toy":
         res: Any = ex.toy_experiment(progress=progress)
     elif name == "arm" and method == "constants":  # the half_sontag run's Theorem 1 constants
@@ -193,19 +224,10 @@ def _run_job(job: Job, work: str, figures: bool, progress: Callable[[str], None]
         res = ex.optimizer_experiment(progress=progress)
     else:
         raise ValueError(f"unknown reproduce job {job!r}")
-    if figures:
-        from sp_gym import plotting
-
-        if name == "toy":
-            plotting.toy_phase_plane(res, path / "toy_phase_plane.png")
-        elif name == "arm" and method == "half_sontag":
-            plotting.arm_figures(res, path / "arm.png")
-        elif name == "optimizer":
-            plotting.optimizer_figure(res, path / "optimizer.png")
     return res
 
 
-def _take_jobs(jobs: Any, results: Any, work: str, figures: bool) -> None:
+def _take_jobs(jobs: Any, results: Any, work: str) -> None:
     """A worker process: run jobs from ``jobs`` until its ``None``, reporting to ``results``
     (``("line", time, text)``, ``("done", job, result)``, ``("error", job, text)``, then
     ``("exit",)``). Ctrl-C is the parent's to handle (it terminates the workers)."""
@@ -214,10 +236,11 @@ def _take_jobs(jobs: Any, results: Any, work: str, figures: bool) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        while (job := jobs.get()) is not None:
+        while (item := jobs.get()) is not None:
+            job, payload = item
             try:
-                res = _run_job(job, work, figures,
-                               lambda text: results.put(("line", time.time(), text)))
+                res = _run_job(job, work, lambda text: results.put(("line", time.time(), text)),
+                               payload)
             except Exception as err:
                 results.put(("error", job, f"{type(err).__name__}: {err}\n"
                              + "".join(traceback.format_exception(err))))
@@ -227,30 +250,59 @@ def _take_jobs(jobs: Any, results: Any, work: str, figures: bool) -> None:
         results.put(("exit",))
 
 
-def _run_jobs(jobs: list[Job], work: Path, figures: bool, workers: int,
-              progress: Callable[[str, float | None], None]) -> dict[Job, Any]:
-    """Run ``jobs``, each exactly once, on this process and ``workers - 1`` spawned ones.
+def _run_jobs(jobs: list[Job], work: Path, workers: int,
+              progress: Callable[[str, float | None], None],
+              dependent: tuple[_Dependent, ...] = ()) -> dict[Job, Any]:
+    """Run ``jobs``, each exactly once, on this process and ``workers - 1`` spawned ones, and
+    each of ``dependent`` once the jobs it needs have finished.
 
-    Every process takes the next job from one queue when it is free (in ``jobs``' order), so
-    a process compiling kernels for minutes on a cold cache never holds up the others. This
-    process relays the workers' progress lines whenever it reports its own and while it waits
-    for their last jobs; a worker's failure stops the run with its traceback.
+    Every process takes the next job from one queue when it is free (in ``jobs``' order, a
+    dependent job behind those queued before its inputs were in), so a process compiling
+    kernels for minutes on a cold cache never holds up the others, and the last figure is drawn
+    by whichever process is free, not after the last sweep. This process relays the workers'
+    progress lines whenever it reports its own and while it waits for jobs; a worker's failure
+    stops the run with its traceback.
     """
+    known = set(jobs)
+    for dep in dependent:
+        missing = [n for n in dep.needs if n not in known]
+        if missing:
+            raise ValueError(f"reproduce: job {dep.job} needs {missing}, which no job before "
+                             "it produces")
+        known.add(dep.job)
     n_workers = min(workers, len(jobs)) - 1
-    if n_workers == 0:
-        return {job: _run_job(job, str(work), figures, lambda t: progress(t, None))
-                for job in jobs}
+    if n_workers <= 0:
+        results: dict[Job, Any] = {}
+        for job in jobs:
+            results[job] = _run_job(job, str(work), lambda t: progress(t, None))
+        for dep in dependent:
+            results[dep.job] = _run_job(dep.job, str(work), lambda t: progress(t, None),
+                                        dep.payload(results))
+        return results
     import multiprocessing as mp
     import queue as queue_mod
 
     ctx = mp.get_context("spawn")
     todo, inbox = ctx.Queue(), ctx.Queue()
     for job in jobs:
-        todo.put(job)
-    for _ in range(n_workers + 1):  # one stop per process, this one included
-        todo.put(None)
-    results: dict[Job, Any] = {}
+        todo.put((job, None))
+    waiting = list(dependent)
+    stopped = False
+    results = {}
     exited = 0
+
+    def release() -> None:
+        """Queue the dependent jobs whose inputs are in; after the last, one stop per process
+        (this one included), so that every job is taken before any stop."""
+        nonlocal stopped
+        for dep in list(waiting):
+            if all(n in results for n in dep.needs):
+                todo.put((dep.job, dep.payload(results)))
+                waiting.remove(dep)
+        if not waiting and not stopped:
+            for _ in range(n_workers + 1):
+                todo.put(None)
+            stopped = True
 
     def handle(msg: tuple[Any, ...]) -> None:
         nonlocal exited
@@ -268,31 +320,45 @@ def _run_jobs(jobs: list[Job], work: Path, figures: bool, workers: int,
             try:
                 handle(inbox.get_nowait())
             except queue_mod.Empty:
+                release()
                 return
+
+    def check_workers() -> None:
+        dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+        if dead and inbox.empty():
+            raise RuntimeError(
+                f"sp-gym reproduce: a worker process died (exit code {dead[0]}) "
+                f"before finishing; rerun with --workers 1 to run in one process")
 
     def mine(text: str) -> None:
         progress(text, None)
         relay()
 
-    procs = [ctx.Process(target=_take_jobs, args=(todo, inbox, str(work), figures),
+    procs = [ctx.Process(target=_take_jobs, args=(todo, inbox, str(work)),
                          daemon=True) for _ in range(n_workers)]
     try:
         for proc in procs:
             proc.start()
-        while (job := todo.get()) is not None:
-            results[job] = _run_job(job, str(work), figures, mine)
+        release()
+        while True:
+            try:  # (briefly: a dependent job may be waiting for a worker's result)
+                item = todo.get(timeout=0.05)
+            except queue_mod.Empty:
+                relay()
+                check_workers()
+                continue
+            if item is None:
+                break
+            job, payload = item
+            results[job] = _run_job(job, str(work), mine, payload)
             relay()
         while exited < n_workers:
             try:
                 handle(inbox.get(timeout=0.2))
             except queue_mod.Empty:
-                dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
-                if dead and inbox.empty():
-                    raise RuntimeError(
-                        f"sp-gym reproduce: a worker process died (exit code {dead[0]}) "
-                        f"before finishing; rerun with --workers 1 to run in one process")
+                check_workers()
         relay()
-        missing = [job for job in jobs if job not in results]
+        missing = [job for job in [*jobs, *(d.job for d in dependent)] if job not in results]
         if missing:  # e.g. a result that could not be sent back (pickled) from its worker
             raise RuntimeError(f"sp-gym reproduce: jobs {missing} finished in a worker without "
                                "a result; rerun with --workers 1 to run in one process")
@@ -312,10 +378,21 @@ def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures
     # and its other two filters, which share its kernels
     order = [j for n in ("arm", "toy", "optimizer") if n in names for j in _JOBS[n][:1]]
     order += [j for j in _JOBS["arm"][:0:-1] if "arm" in names]
+    # the figures after every sweep (queued once their inputs are in), on whichever process is
+    # free: the one of each experiment from its first job, the margins figure from all of them
+    # (the arm's certified by its constants)
+    plots = [_Dependent(("figure", n), (_JOBS[n][0],),
+                        functools.partial(_job_result, _JOBS[n][0]))
+             for n in EXPERIMENTS if n in names]
+    plots.append(_Dependent(("figure", "margins"),
+                            tuple(j for n in names for j in _JOBS[n][:1])
+                            + ((("arm", "constants"),) if "arm" in names else ()),
+                            lambda res: {n: _first_result(res, n) for n in EXPERIMENTS
+                                         if n in names}))
     bar = _Progress(sum(_lines(j) for j in order))
     t0 = time.perf_counter()
     try:
-        results = _run_jobs(order, work, figures, workers, bar)
+        results = _run_jobs(order, work, workers, bar, tuple(plots) if figures else ())
     finally:
         bar.close()
     summary: dict[str, Any] = {}
@@ -335,8 +412,7 @@ def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures
         for i, r in enumerate(toy):
             _write_csv(r, work / f"toy_start{i}.csv")
     if "arm" in names:
-        arm = results[("arm", "half_sontag")] = ex.certified(results[("arm", "half_sontag")],
-                                                             results[("arm", "constants")])
+        arm = _first_result(results, "arm")
         summary["arm"] = _sweep_summary(arm)
         summary["arm"]["comparison"] = {}
         _write_csv(arm, work / "arm_half_sontag.csv")
@@ -353,13 +429,18 @@ def _run_into(names: tuple[str, ...], which: str, out: Path, work: Path, figures
     summary["_meta"] = {"command": f"sp-gym reproduce {which} --out {out}",
                         "seconds": round(time.perf_counter() - t0, 2), "deterministic": True}
     (work / "summary.json").write_text(json.dumps(summary, indent=2, default=_finite) + "\n")
-    if figures:
-        from sp_gym import plotting
-
-        plotting.violation_summary(
-            {n: results[_JOBS[n][0]] for n in ("toy", "arm", "optimizer") if n in names},
-            work / "margins_vs_eps.png")
     return summary
+
+
+def _job_result(job: Job, results: dict[Job, Any]) -> Any:
+    return results[job]
+
+
+def _first_result(results: dict[Job, Any], name: str) -> Any:
+    """The result of experiment ``name``'s first job; the arm's certified by its constants."""
+    if name == "arm":
+        return ex.certified(results[("arm", "half_sontag")], results[("arm", "constants")])
+    return results[_JOBS[name][0]]
 
 
 def format_table(summary: dict[str, Any]) -> str:

@@ -277,7 +277,7 @@ def test_a_job_failing_in_a_worker_stops_the_run_with_its_traceback(tmp_path: Pa
     lines: list[str] = []
     # this process takes the toy (the first job); the spawned worker takes the bad one
     with pytest.raises(RuntimeError, match=r"job \('nope', None\) failed in a worker") as err:
-        reproduce._run_jobs([("toy", None), ("nope", None)], tmp_path, False, 2,
+        reproduce._run_jobs([("toy", None), ("nope", None)], tmp_path, 2,
                             lambda text, when: lines.append(text))
     assert "ValueError: unknown reproduce job ('nope', None)" in str(err.value)
     assert "Traceback" in str(err.value)
