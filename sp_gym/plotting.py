@@ -99,15 +99,15 @@ def arm_figures(res: SweepResult, path: Path) -> Path:
     q1 = np.linspace(-20, 200, 300)
     q2 = np.linspace(-100, 100, 240)
     Q1, Q2 = np.meshgrid(q1, q2)
-    worst = np.empty_like(Q1)
-    c = np.empty(arm.n_constraints)
     values = arm.kernels.constraint_values
     assert values is not None, "completed kernels always have constraint_values"
-    x = np.zeros(4)  # (q1, q2, 0, 0): the constraints at rest
-    for (i, j), q1_deg in np.ndenumerate(Q1):
-        x[0], x[1] = math.radians(q1_deg), math.radians(Q2[i, j])
-        values(x, arm.p_kernel, c)
-        worst[i, j] = c.min()
+    x = np.zeros((Q1.size, 4))  # (q1, q2, 0, 0): the constraints at rest
+    x[:, 0], x[:, 1] = np.radians(Q1).ravel(), np.radians(Q2).ravel()
+    c = np.empty((Q1.size, arm.n_constraints))
+    p = arm.p_kernel
+    for k in range(Q1.size):  # (rows of x and c: no array made per point)
+        values(x[k], p, c[k])
+    worst = c.min(axis=1).reshape(Q1.shape)
     axes[2].contourf(Q1, Q2, worst, levels=[-1e9, 0.0], colors=["#f4a6a6"])
     axes[2].set_xlabel("q1 (deg)")
     axes[2].set_ylabel("q2 (deg)")
