@@ -351,28 +351,3 @@ def toy_constants(n_grid: int = 20001) -> TheoremConstants:
     # pi(x) = CBF-QP of 2 sin x: the closed loop's own compiled kernel (toy_feedback)
     return estimate_constants(toy, toy_feedback(alpha=1.0, eta=0.1, k=2.0), xs, 1.0, 0.1,
                               bounds=boundary_layer_bounds(toy), exact=True)
-
-
-def warm_up(names: Iterable[str]) -> None:
-    """Compile (or load from the on-disk cache) the kernels the named experiments use.
-
-    ``sp-gym reproduce`` runs this in a second process on a cold machine, so that compilation of
-    one experiment overlaps the simulation of another on the second core.
-    """
-    for name in names:
-        if name == "arm":
-            arm = ArmSystem()
-            fb = arm_feedback()
-            simulate(arm, 1e-3, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
-            simulate(arm, 0.0, fb, np.zeros(6), 0.02, substeps=6, rtol=RTOL, atol=ATOL)
-            CBFFilter(arm, "half_sontag")(np.zeros(4), np.zeros(2))
-            arm.barrier(np.zeros(4))
-            arm.reduced(np.zeros(4), np.zeros(2))
-        elif name == "optimizer":
-            plant = PlantOptimizerSystem()
-            y0 = np.array([4.0, -3.0, 0.0])
-            simulate(plant, 0.05, HOLD, y0, 0.02, substeps=2, action=np.array([-3.0]))
-            simulate(plant, 0.0, HOLD, y0, 0.02, substeps=2, action=np.array([-3.0]))
-        elif name == "toy":
-            simulate(ToySystem(), 0.1, toy_feedback(), np.zeros(2), 0.02, substeps=2,
-                     rtol=RTOL, atol=ATOL)
