@@ -3,7 +3,8 @@
 Every kernel in :mod:`sp_gym.systems`, :mod:`sp_gym.safety` and :mod:`sp_gym.integrate` is written
 once, as plain Python on float64 arrays, and compiled with numba when it is available. Setting the
 environment variable ``SP_GYM_DISABLE_JIT=1`` (or numba's own ``NUMBA_DISABLE_JIT=1``) runs the very
-same functions uncompiled: identical results, about 100x slower, useful for debugging.
+same functions uncompiled: identical results, 80-500x slower (the arm's step behind ``qp``:
+8.7-22 ms against 0.26 ms compiled, ``benchmarks/results.md``), useful for debugging.
 """
 
 from __future__ import annotations

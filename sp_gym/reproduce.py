@@ -108,8 +108,9 @@ def run(which: str = "all", out: str | Path = "reproduce_out", figures: bool = T
 
     The sweeps (the toy, the arm under each of its three filters, the plant) and the arm's
     Theorem 1 constants run as separate jobs on ``workers`` processes (default:
-    :func:`default_workers`; ``1`` runs them one after another in this process). Every job is
-    deterministic, so the files do not depend on ``workers``.
+    :func:`default_workers`; ``1`` runs them one after another in this process), and so does
+    each figure, queued once the results it draws are in. Every job is deterministic, so the
+    files do not depend on ``workers``.
 
     Kernels compile in the foreground (:func:`sp_gym._background.prefer_foreground`).
     Everything is written into a hidden temporary directory inside ``out`` first and moved into
