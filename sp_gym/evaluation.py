@@ -79,7 +79,8 @@ def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: ArrayLi
     "does this run violate?" (``not safe(tol)``) exactly as the whole run would, sooner.
     """
     if stop_below is not None and not math.isfinite(stop_below):
-        raise ValueError(f"simulate: stop_below must be finite or None, got {stop_below!r}")
+        raise InvalidParameterError(
+            f"simulate: stop_below must be finite or None, got {stop_below!r}")
     it = Integrator(system, eps, dt, substeps, feedback, rtol=rtol, atol=atol)
     it.y[:] = np.asarray(y0, dtype=np.float64)
     a = np.zeros(system.n_u) if action is None else np.asarray(action, dtype=np.float64)
