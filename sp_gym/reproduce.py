@@ -188,20 +188,14 @@ class _Dependent:
     payload: Callable[[dict[Job, Any]], Any]
 
 
-#: The figures: ``("figure", name)`` jobs (:class:`_Dependent`), drawn from ``payload``, the
-#: results of the jobs they need.
-_FIGURES: dict[str, tuple[str, Callable[[Any, Path], Any]]] = {
-    "toy": ("toy_phase_plane.png", lambda res, path: _plotting().toy_phase_plane(res, path)),
-    "arm": ("arm.png", lambda res, path: _plotting().arm_figures(res, path)),
-    "optimizer": ("optimizer.png", lambda res, path: _plotting().optimizer_figure(res, path)),
-    "margins": ("margins_vs_eps.png", lambda res, path: _plotting().violation_summary(res, path)),
+#: The figures: ``("figure", name)`` jobs (:class:`_Dependent`): the file, and the function of
+#: :mod:`sp_gym.plotting` that draws it from ``payload``, the results of the jobs it needs.
+_FIGURES: dict[str, tuple[str, str]] = {
+    "toy": ("toy_phase_plane.png", "toy_phase_plane"),
+    "arm": ("arm.png", "arm_figures"),
+    "optimizer": ("optimizer.png", "optimizer_figure"),
+    "margins": ("margins_vs_eps.png", "violation_summary"),
 }
-
-
-def _plotting() -> Any:
-    from sp_gym import plotting
-
-    return plotting
 
 
 def _run_job(job: Job, work: str, progress: Callable[[str], None], payload: Any = None) -> Any:
@@ -210,8 +204,10 @@ def _run_job(job: Job, work: str, progress: Callable[[str], None], payload: Any 
     name, method = job
     path = Path(work)
     if name == "figure":
+        from sp_gym import plotting
+
         file, draw = _FIGURES[str(method)]
-        draw(payload, path / file)
+        getattr(plotting, draw)(payload, path / file)
         return None
     if name == "toy":
         res: Any = ex.toy_experiment(progress=progress)
@@ -257,12 +253,12 @@ def _run_jobs(jobs: list[Job], work: Path, workers: int,
     """Run ``jobs``, each exactly once, on this process and ``workers - 1`` spawned ones, and
     each of ``dependent`` once the jobs it needs have finished.
 
-    Every process takes the next job from one queue when it is free (in ``jobs``' order, a
-    dependent job behind those queued before its inputs were in), so a process compiling
-    kernels for minutes on a cold cache never holds up the others, and the last figure is drawn
-    by whichever process is free, not after the last sweep. This process relays the workers'
-    progress lines whenever it reports its own and while it waits for jobs; a worker's failure
-    stops the run with its traceback.
+    This process takes the first job; then every process takes the next job from one queue when
+    it is free (in ``jobs``' order, a dependent job behind those queued before its inputs were
+    in), so a process compiling kernels for minutes on a cold cache never holds up the others,
+    and the last figure is drawn by whichever process is free, not after the last sweep. This
+    process relays the workers' progress lines whenever it reports its own and while it waits
+    for jobs; a worker's failure stops the run with its traceback.
     """
     known = set(jobs)
     for dep in dependent:
@@ -335,24 +331,30 @@ def _run_jobs(jobs: list[Job], work: Path, workers: int,
         progress(text, None)
         relay()
 
-    procs = [ctx.Process(target=_take_jobs, args=(todo, inbox, str(work)),
-                         daemon=True) for _ in range(n_workers)]
-    try:
-        for proc in procs:
-            proc.start()
-        release()
-        while True:
-            try:  # (briefly: a dependent job may be waiting for a worker's result)
-                item = todo.get(timeout=0.05)
+    def take() -> Any:
+        """The next job for this process (``None``: stop). While dependent jobs wait for
+        results, only briefly at a time, relaying meanwhile: a worker blocked in ``get`` holds
+        the queue's read lock, so a timed ``get`` here returns empty while that worker waits."""
+        while not stopped:
+            try:
+                return todo.get(timeout=0.05)
             except queue_mod.Empty:
                 relay()
                 check_workers()
-                continue
-            if item is None:
-                break
+        return todo.get()  # every job and stop is queued
+
+    procs = [ctx.Process(target=_take_jobs, args=(todo, inbox, str(work)),
+                         daemon=True) for _ in range(n_workers)]
+    try:
+        release()
+        item = todo.get()  # the first job is this process's: taken before any worker starts
+        for proc in procs:
+            proc.start()
+        while item is not None:
             job, payload = item
             results[job] = _run_job(job, str(work), mine, payload)
             relay()
+            item = take()
         while exited < n_workers:
             try:
                 handle(inbox.get(timeout=0.2))
