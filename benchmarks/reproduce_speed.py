@@ -10,6 +10,11 @@ Run from a checkout with a warm kernel cache: ``python benchmarks/reproduce_spee
 * **the whole command**: ``sp-gym reproduce --workers 1`` (one process, one job after another)
   against the default (``--workers`` = this machine's CPUs, this process taking jobs too),
   alternating fresh runs; wall-clock ratios. The output files are the same either way.
+* with ``--against OTHER_TREE`` (a checkout of an older commit, e.g. ``git worktree add
+  /tmp/old <rev>``): the default command from this tree against the same from ``OTHER_TREE``
+  (through ``PYTHONPATH``), alternating fresh runs, and whether their ``summary.json`` agree
+  (but for the command and the seconds). Kernel files unchanged between the two trees share
+  the warm cache.
 """
 
 from __future__ import annotations
@@ -95,12 +100,43 @@ def reproduce(repeats: int) -> None:
           f"medians {statistics.median(one) / statistics.median(par):.2f}x")
 
 
+def against(other: Path, repeats: int) -> None:
+    import json
+    import os
+
+    trees = {"this tree": Path(__file__).resolve().parents[1], "other tree": other.resolve()}
+    walls: dict[str, list[float]] = {label: [] for label in trees}
+    summaries: dict[str, dict] = {}
+    for _ in range(repeats):
+        for label, tree in trees.items():
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            with tempfile.TemporaryDirectory() as out:
+                t = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "sp_gym.cli", "reproduce", "--out",
+                                str(Path(out) / "r")], check=True, capture_output=True, env=env)
+                walls[label].append(time.perf_counter() - t)
+                summary = json.loads((Path(out) / "r" / "summary.json").read_text())
+                summary.pop("_meta")
+                summaries[label] = summary
+    new, old = walls["this tree"], walls["other tree"]
+    same = summaries["this tree"] == summaries["other tree"]
+    print(f"sp-gym reproduce (warm), {repeats} alternating runs each: this tree "
+          f"{', '.join(f'{w:.1f}' for w in new)} s, {other} {', '.join(f'{w:.1f}' for w in old)}"
+          f" s: ratio of medians {statistics.median(new) / statistics.median(old):.2f}; "
+          f"summaries {'identical' if same else 'DIFFER'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-reproduce", action="store_true")
+    ap.add_argument("--against", type=Path, default=None, metavar="OTHER_TREE",
+                    help="only time the default command against the same from OTHER_TREE")
     args = ap.parse_args()
+    if args.against is not None:
+        against(args.against, args.repeats)
+        return
     constants(args.samples, args.repeats)
     if not args.skip_reproduce:
         reproduce(args.repeats)
