@@ -368,6 +368,8 @@ def _run_jobs(jobs: list[Job], work: Path, workers: int,
         return results
     finally:
         for proc in procs:
+            if proc.pid is None:  # not started: the run failed (or was interrupted) before
+                continue
             if proc.is_alive():
                 proc.terminate()
             proc.join()

@@ -284,6 +284,15 @@ def test_a_job_failing_in_a_worker_stops_the_run_with_its_traceback(tmp_path: Pa
     assert lines and all(t.startswith("toy/") for t in lines)  # stopped during the toy
 
 
+def test_a_failure_before_the_workers_start_is_raised_as_itself(tmp_path: Path) -> None:
+    """A dependent job whose payload fails as it is queued, before any worker process started:
+    that error, not the cleanup's (joining a process never started)."""
+    bad = reproduce._Dependent(("figure", "toy"), (), lambda results: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        reproduce._run_jobs([("toy", None), ("optimizer", None)], tmp_path, 2,
+                            lambda text, when: None, (bad,))
+
+
 # ---------------------------------------------------------------------------------------------
 # options and errors
 # ---------------------------------------------------------------------------------------------
