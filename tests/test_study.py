@@ -364,8 +364,8 @@ def test_ctrl_c_stops_cleanly_and_resumes(tmp_path: Path) -> None:
     checkpoint: exit 130 with one message, no process of the command's session left (its local
     Ray included); the same command again finishes the trial from its checkpoint."""
     # 4x the tiny budget: training at about 1000 steps/s on a warm cache otherwise ends within
-    # 2 s of its second checkpoint, a window a poller starved by a loaded host can miss (seen in
-    # CI: the trial finished before the signal)
+    # 2 s of its second checkpoint, a short window for the poller below (added when cold CI runs
+    # finished the trial despite the signal; the cause found then was the ignored SIGINT below)
     study = write_study(tmp_path / "s.yaml", {**TINY, "seeds": [0], "train": {
         **TINY["train"], "filter": ["qp"], "timesteps": 4 * STEPS}})
     out = tmp_path / "out"
