@@ -30,6 +30,9 @@ try:  # pragma: no cover - exercised implicitly by every import
     import numba as _numba
 
     HAVE_NUMBA: bool = os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0")
+    from sp_gym import _numba_inline
+
+    _numba_inline.install()  # a third off the arm's cold compile, same machine code
 except ImportError:  # pragma: no cover
     _numba = None  # type: ignore[assignment]
     HAVE_NUMBA = False
