@@ -1,11 +1,13 @@
 """Cold and warm start times of every sp_gym env, unfiltered and with ``CBFSafetyFilter``.
 
 Run from a checkout: ``python benchmarks/cold_start.py`` (``--envs sp_gym/Toy-v0`` for some,
-``--repeat 2`` for several cold/warm pairs, ``--kernels 8`` for the slowest kernels of each
-cold start, with ``--mode foreground``). Every measurement is a fresh Python process that
-imports sp_gym, makes the env (wrapped in ``CBFSafetyFilter(method="qp")`` for the filtered
-rows), resets it and steps it once (**first step**: seconds from the process's start), then
-waits until every kernel is compiled and steps again on the machine code (**compiled**):
+``--repeat 2`` for several cold/warm pairs, ``--kernels 8`` for the slowest kernels of each cold
+start, with ``--mode foreground``; ``--against-env SP_GYM_NUMBA_INLINE_COPIES=1`` for each cold
+start timed against one with that variable set, alternating, and the ratio). Every measurement is a
+fresh Python process that imports sp_gym, makes the env (wrapped in
+``CBFSafetyFilter(method="qp")`` for the filtered rows), resets it and steps it once (**first
+step**: seconds from the process's start), then waits until every kernel is compiled and steps
+again on the machine code (**compiled**):
 
 * **cold**: with an empty temporary cache directory (``SP_GYM_CACHE_DIR``): every kernel is
   compiled. In the default mode (``SP_GYM_COMPILE=background``, :mod:`sp_gym._background`) by
@@ -96,10 +98,11 @@ def child(env_id: str, filtered: bool) -> None:
                                   "compiled": t5 - t0, "compiles": compiles}))
 
 
-def measure(env_id: str, filtered: bool, cache: str, mode: str) -> dict[str, Any]:
-    """One fresh process with ``SP_GYM_CACHE_DIR=cache`` and ``SP_GYM_COMPILE=mode``; its
-    RESULT and wall time."""
-    env = {**os.environ, "SP_GYM_CACHE_DIR": cache, "SP_GYM_COMPILE": mode,
+def measure(env_id: str, filtered: bool, cache: str, mode: str,
+            extra_env: dict[str, str] | None = None) -> dict[str, Any]:
+    """One fresh process with ``SP_GYM_CACHE_DIR=cache`` and ``SP_GYM_COMPILE=mode`` (and
+    ``extra_env``); its RESULT and wall time."""
+    env = {**os.environ, **(extra_env or {}), "SP_GYM_CACHE_DIR": cache, "SP_GYM_COMPILE": mode,
            "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
     cmd = [sys.executable, __file__, "--child", env_id] + (["--filtered"] if filtered else [])
     t = time.perf_counter()
@@ -126,18 +129,35 @@ def main() -> None:
     ap.add_argument("--mode", choices=("background", "foreground"), default="background",
                     help="SP_GYM_COMPILE of the measured processes (foreground: compile before "
                          "the first call, and per-kernel compile times)")
+    ap.add_argument("--against-env", metavar="NAME=VALUE",
+                    help="also time each cold start with this variable set (the baseline), "
+                         "alternating with the plain one, and print the ratio of the medians "
+                         "of their 'compiled' times (e.g. SP_GYM_NUMBA_INLINE_COPIES=1)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--filtered", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         child(args.child, args.filtered)
         return
+    baseline_env: dict[str, str] | None = None
+    if args.against_env:
+        name, sep, value = args.against_env.partition("=")
+        if not sep or not name:
+            ap.error(f"--against-env {args.against_env!r}: expected NAME=VALUE")
+        baseline_env = {name: value}
     rows = []
+    ratios = []
     for env_id in args.envs:
         for filtered in (False,) if args.unfiltered_only else (False, True):
             label = env_id + (" + CBFSafetyFilter(qp)" if filtered else "")
-            cold, warm = [], []
+            cold, warm, base = [], [], []
             for _ in range(args.repeat):
+                if baseline_env is not None:
+                    with tempfile.TemporaryDirectory(prefix="sp_gym_cold_") as cache:
+                        base.append(measure(env_id, filtered, cache, args.mode, baseline_env))
+                        if "skipped" in base[-1]:
+                            cold.append(base[-1])
+                            break
                 with tempfile.TemporaryDirectory(prefix="sp_gym_cold_") as cache:
                     cold.append(measure(env_id, filtered, cache, args.mode))
                     if "skipped" in cold[-1]:
@@ -152,6 +172,13 @@ def main() -> None:
                   f"{_range([r['compiled'] for r in cold])} s; "
                   f"warm {_range([r['total'] for r in warm])} s "
                   f"(process {_range([r['wall'] for r in warm])} s)", flush=True)
+            if base:
+                ratio = (statistics.median(r["compiled"] for r in cold)
+                         / statistics.median(r["compiled"] for r in base))
+                ratios.append((label, base, cold, ratio))
+                print(f"    baseline ({args.against_env}): compiled "
+                      f"{_range([r['compiled'] for r in base])} s (cpu "
+                      f"{_range([r['cpu'] for r in base])} s); ratio {ratio:.2f}")
             slowest = sorted(cold[-1]["compiles"], key=lambda c: -c["self"])[:args.kernels]
             for c in slowest:
                 print(f"    {c['self']:7.2f} s self ({c['self_cpu']:6.2f} s cpu) "
@@ -163,6 +190,13 @@ def main() -> None:
         print(f"| {label} | {_range([r['total'] for r in cold])} | "
               f"{_range([r['compiled'] for r in cold])} | "
               f"{_range([r['total'] for r in warm])} |")
+    if ratios:
+        print(f"\ncold 'compiled' time against {args.against_env} (alternating, same run)\n")
+        print("| env | baseline (s) | this (s) | ratio of medians |")
+        print("|---|---|---|---|")
+        for label, base, cold, ratio in ratios:
+            print(f"| {label} | {_range([r['compiled'] for r in base])} | "
+                  f"{_range([r['compiled'] for r in cold])} | {ratio:.2f} |")
 
 
 if __name__ == "__main__":
