@@ -15,10 +15,14 @@ compile (``cProfile``: 1,724 block copies, 6.2 million ``deepcopy`` calls; numba
 global compiler lock; ``copy_ir`` is the module's only user of ``copy``). Direct callers of
 ``inline_ir`` (numba's ``InlineOverloads``, which passes a cached IR) keep their copies. The
 machine code is the same: the arm + ``qp`` kernels' assembly, compared function by function, is
-identical with and without it, and their cold compile takes 42-56 s instead of 74-80 s
-(``benchmarks/cold_start.py``). It is installed only when numba's code has the shape this module
-was written against (checked on the code objects, not on a version number); otherwise numba is left
-as it is. ``SP_GYM_NUMBA_INLINE_COPIES=1`` leaves it as it is too.
+identical with and without it. Cold compiles take 0.69-0.95 of the time (the arm + ``qp`` 44.0
+-> 30.1 s, the arm 33.7 -> 24.1 s, the toy + ``qp`` 22.1 -> 18.5 s, the plant 22.1 -> 21.0 s:
+``benchmarks/cold_start.py --mode foreground --repeat 2 --against-env
+SP_GYM_NUMBA_INLINE_COPIES=1``, medians, alternating).
+
+It is installed only when numba's code has the shape this module was written against (checked on
+the code objects, not on a version number); otherwise numba is left as it is.
+``SP_GYM_NUMBA_INLINE_COPIES=1`` leaves it as it is too.
 """
 
 from __future__ import annotations
