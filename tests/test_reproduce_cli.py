@@ -16,6 +16,7 @@ import json
 import math
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -273,8 +274,23 @@ def test_arm_results_do_not_depend_on_the_workers(arm_out, tmp_path: Path) -> No
         assert (tmp_path / name).read_bytes() == (out / name).read_bytes(), name
 
 
-def test_a_job_failing_in_a_worker_stops_the_run_with_its_traceback(tmp_path: Path) -> None:
+def test_a_job_failing_in_a_worker_stops_the_run_with_its_traceback(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     lines: list[str] = []
+
+    def busy_toy(job: Any, work: str, progress: Any, payload: Any = None) -> Any:
+        """This process's first job, busy (reporting progress) until the worker's failure
+        stops it: with the real toy, a warm cache and a slow spawn, this process finished the
+        toy and took the bad job itself before the worker was up. (The spawned worker imports
+        the real ``_run_job``.)"""
+        assert job == ("toy", None)
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline:
+            progress("toy/ busy")
+            time.sleep(0.05)
+        return None
+
+    monkeypatch.setattr(reproduce, "_run_job", busy_toy)
     # this process takes the toy (the first job); the spawned worker takes the bad one
     with pytest.raises(RuntimeError, match=r"job \('nope', None\) failed in a worker") as err:
         reproduce._run_jobs([("toy", None), ("nope", None)], tmp_path, 2,
