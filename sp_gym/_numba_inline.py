@@ -55,18 +55,24 @@ def _nested_code(code: types.CodeType, name: str) -> types.CodeType | None:
 def _shape_matches(module: types.ModuleType) -> bool:
     """Whether numba's inliner is the one this fix was written against.
 
-    ``inline_function`` calls ``run_untyped_passes`` and then ``inline_ir``; ``inline_ir``'s
-    nested ``copy_ir`` calls ``copy.deepcopy``; the module's ``copy`` is the standard module.
+    ``inline_function`` calls ``run_untyped_passes`` and then ``inline_ir``;
+    ``run_untyped_passes`` builds the IR from the bytecode each time (it names no cache, which
+    would make the copies necessary); ``inline_ir``'s nested ``copy_ir`` calls
+    ``copy.deepcopy``; the module's ``copy`` is the standard module.
     """
     worker = getattr(module, "InlineWorker", None)
-    inline_function = getattr(worker, "inline_function", None)
-    inline_ir = getattr(worker, "inline_ir", None)
-    if not isinstance(inline_function, types.FunctionType) or not isinstance(
-            inline_ir, types.FunctionType):
-        return False
-    copy_ir = _nested_code(inline_ir.__code__, "copy_ir")
+    codes: list[types.CodeType] = []
+    for name in ("inline_function", "run_untyped_passes", "inline_ir"):
+        function = getattr(worker, name, None)
+        if not isinstance(function, types.FunctionType):
+            return False
+        codes.append(function.__code__)
+    inline_function, run_untyped_passes, inline_ir = codes
+    builds = run_untyped_passes.co_names
+    copy_ir = _nested_code(inline_ir, "copy_ir")
     return (getattr(module, "copy", None) is copy
-            and {"run_untyped_passes", "inline_ir"} <= set(inline_function.__code__.co_names)
+            and {"run_untyped_passes", "inline_ir"} <= set(inline_function.co_names)
+            and "ExtractByteCode" in builds and not any("cache" in n.lower() for n in builds)
             and copy_ir is not None and {"copy", "deepcopy"} <= set(copy_ir.co_names))
 
 

@@ -127,7 +127,28 @@ def test_numba_is_left_alone_when_its_code_has_another_shape() -> None:
     fake.copy = __import__("copy")  # type: ignore[attr-defined]
     assert not _numba_inline._shape_matches(fake)
     fake.InlineWorker.inline_function = lambda self: self.run_untyped_passes(self.inline_ir)
-    assert not _numba_inline._shape_matches(fake), "not a function, and copy_ir missing"
+    assert not _numba_inline._shape_matches(fake), "no run_untyped_passes, no copy_ir"
+
+    # numba's own code, but with a run_untyped_passes that caches its IR: the copies matter
+    class CachingWorker(inline_closurecall.InlineWorker):
+        _ir_cache: dict = {}
+
+        def run_untyped_passes(self, func, enable_ssa=False):  # noqa: ANN001, ANN201
+            if func not in self._ir_cache:
+                self._ir_cache[func] = super().run_untyped_passes(func, enable_ssa)
+            return self._ir_cache[func]
+
+    CachingWorker.inline_function = inline_closurecall.InlineWorker.inline_function.__wrapped__
+    caching = types.ModuleType("caching_inline_closurecall")
+    caching.InlineWorker = CachingWorker  # type: ignore[attr-defined]
+    caching.copy = fake.copy  # type: ignore[attr-defined]
+    assert not _numba_inline._shape_matches(caching)
+    plain = types.ModuleType("plain_inline_closurecall")
+    original = inline_closurecall.InlineWorker.inline_function.__wrapped__
+    plain.InlineWorker = type(  # type: ignore[attr-defined]
+        "InlineWorker", (inline_closurecall.InlineWorker,), {"inline_function": original})
+    plain.copy = fake.copy  # type: ignore[attr-defined]
+    assert _numba_inline._shape_matches(plain), "numba's own code has the shape"
     assert _numba_inline.install() and _numba_inline.installed(), "idempotent"
 
 
