@@ -20,7 +20,9 @@ Run from a checkout with a warm kernel cache: ``python benchmarks/reproduce_spee
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -101,9 +103,6 @@ def reproduce(repeats: int) -> None:
 
 
 def against(other: Path, repeats: int) -> None:
-    import json
-    import os
-
     trees = {"this tree": Path(__file__).resolve().parents[1], "other tree": other.resolve()}
     walls: dict[str, list[float]] = {label: [] for label in trees}
     summaries: dict[str, dict] = {}
