@@ -20,6 +20,7 @@ from sp_gym.evaluation import CriticalEps, Trajectory, critical_eps, simulate
 from sp_gym.integrate import HOLD
 from sp_gym.safety.composite import (
     TheoremConstants,
+    barrier_values,
     boundary_layer_bounds,
     eps_bar_from_constants,
     estimate_constants,
@@ -205,20 +206,19 @@ def sample_arm_safe_set(n: int, seed: int) -> np.ndarray:
     prm = arm.params
     rng = np.random.default_rng(seed)
     g = prm.hocbf_gamma
-    out: list[np.ndarray] = []
-    while len(out) < n:
+    chunks: list[np.ndarray] = []
+    found = 0
+    while found < n:
         q1 = rng.uniform(prm.q_min[0], prm.q_max[0], 4 * n)
         q2 = rng.uniform(prm.q_min[1], prm.q_max[1], 4 * n)
         # joint-limit HOCBFs bound the velocities: -g (q - q_min) <= w <= g (q_max - q)
         w1 = rng.uniform(-g * (q1 - prm.q_min[0]), g * (prm.q_max[0] - q1))
         w2 = rng.uniform(-g * (q2 - prm.q_min[1]), g * (prm.q_max[1] - q2))
-        grad = np.empty(4)
-        for x in np.column_stack([q1, q2, w1, w2]):
-            if arm.kernels.barrier(x, arm.p_kernel, grad) >= 0.0:  # arm.barrier(x)[0], unallocated
-                out.append(x)
-                if len(out) == n:
-                    break
-    return np.array(out)
+        candidates = np.column_stack([q1, q2, w1, w2])
+        h, _ = barrier_values(arm, candidates)  # arm.barrier at every row, one compiled loop
+        chunks.append(candidates[h >= 0.0][: n - found])  # the first accepted, in draw order
+        found += chunks[-1].shape[0]
+    return np.concatenate(chunks)
 
 
 def arm_constants(method: str = "half_sontag", sigma: float = 0.1, kp: float = 10.0,
@@ -228,9 +228,14 @@ def arm_constants(method: str = "half_sontag", sigma: float = 0.1, kp: float = 1
     arm = ArmSystem()
     samples = sample_arm_safe_set(n_samples, seed)
     # the closed loop's own compiled kernel (arm_policy's law, the one simulate() runs)
+    barrier, p, grad = arm.kernels.barrier, arm.p_kernel, np.empty(arm.n_x)
+
+    def in_set(x: np.ndarray) -> bool:  # arm.barrier(x)[0] >= 0, without its checks
+        return bool(barrier(x, p, grad) >= 0.0)
+
     return estimate_constants(arm, arm_feedback(method, sigma, kp, kd), samples,
                               arm.default_alpha, arm.default_eta, refine=refine,
-                              in_set=lambda x: arm.barrier(x)[0] >= 0.0)
+                              in_set=in_set)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -20,6 +20,7 @@ import scipy.linalg
 import sp_gym  # noqa: F401  (registers the envs)
 from sp_gym.errors import InvalidParameterError
 from sp_gym.safety.composite import (
+    barrier_values,
     boundary_layer_bounds,
     composite_barrier,
     estimate_constants,
@@ -28,7 +29,7 @@ from sp_gym.safety.composite import (
     solve_lyapunov,
 )
 from sp_gym.safety.filters import CBFFilter
-from sp_gym.systems import ArmParams, ArmSystem, ToyParams, ToySystem
+from sp_gym.systems import ArmParams, ArmSystem, PlantOptimizerSystem, ToyParams, ToySystem
 from sp_gym.wrappers import CBFSafetyFilter
 
 # ---------------------------------------------------------------------------------------------
@@ -272,6 +273,63 @@ def test_estimate_constants_matches_per_sample_reference_and_the_compiled_policy
     refined = estimate_constants(arm, fb, samples, arm.default_alpha, arm.default_eta,
                                  refine=1, in_set=lambda x: arm.barrier(x)[0] >= 0.0)
     assert refined.L_h >= by_kernel.L_h and refined.L_zeq >= by_kernel.L_zeq
+
+
+def test_estimate_constants_of_a_compiled_law_is_its_per_sample_loop_bit_for_bit() -> None:
+    # the compiled loops over the samples (sp_gym.safety._rows_template and
+    # _closed_loop_template) call the same kernels in the same order as one Python call per
+    # sample through feedback_policy: the same suprema, to the last bit
+    from sp_gym import experiments as ex
+
+    arm = ArmSystem()
+    samples = ex.sample_arm_safe_set(300, seed=5)
+    fb = ex.arm_feedback("half_sontag", 0.1, 10.0, 4.0)
+    ref = _reference_constants(arm, feedback_policy(arm, fb), samples)
+    got = estimate_constants(arm, fb, samples, arm.default_alpha, arm.default_eta)
+    assert (got.L_f, got.L_h, got.L_rs, got.L_zeq) == ref
+    # and the qp filter (the filter kernel's other branch: the QP with input bounds)
+    fb_qp = ex.arm_feedback("qp", 0.1, 10.0, 4.0)
+    ref_qp = _reference_constants(arm, feedback_policy(arm, fb_qp), samples)
+    got_qp = estimate_constants(arm, fb_qp, samples, arm.default_alpha, arm.default_eta)
+    assert (got_qp.L_f, got_qp.L_h, got_qp.L_rs, got_qp.L_zeq) == ref_qp
+
+
+@pytest.mark.parametrize("system", [ArmSystem(), ToySystem(), PlantOptimizerSystem()],
+                         ids=lambda s: type(s).__name__)
+def test_barrier_values_is_the_barrier_row_by_row(system) -> None:
+    rng = np.random.default_rng(11)
+    xs = rng.normal(size=(50, system.n_x)) * 2.0
+    h, grads = barrier_values(system, xs)
+    assert h.shape == (50,) and grads.shape == xs.shape
+    for x, hi, gi in zip(xs, h, grads):
+        h_ref, g_ref = system.barrier(x)
+        assert hi == h_ref and np.array_equal(gi, g_ref)
+    wrong = rf"samples must have shape \(n, {system.n_x}\)"
+    with pytest.raises(InvalidParameterError, match=wrong):
+        barrier_values(system, np.zeros((3, system.n_x + 1)))
+
+
+def test_sample_arm_safe_set_keeps_the_first_accepted_draws_in_order() -> None:
+    # the rejection sampler, one candidate at a time (the loop that the batched barrier replaced)
+    from sp_gym import experiments as ex
+
+    arm = ArmSystem()
+    prm, n, g = arm.params, 500, arm.params.hocbf_gamma
+    rng = np.random.default_rng(7)
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        q1 = rng.uniform(prm.q_min[0], prm.q_max[0], 4 * n)
+        q2 = rng.uniform(prm.q_min[1], prm.q_max[1], 4 * n)
+        w1 = rng.uniform(-g * (q1 - prm.q_min[0]), g * (prm.q_max[0] - q1))
+        w2 = rng.uniform(-g * (q2 - prm.q_min[1]), g * (prm.q_max[1] - q2))
+        for x in np.column_stack([q1, q2, w1, w2]):
+            if arm.barrier(x)[0] >= 0.0:
+                out.append(x)
+                if len(out) == n:
+                    break
+    got = ex.sample_arm_safe_set(n, seed=7)
+    assert np.array_equal(got, np.array(out))
+    assert np.all(barrier_values(arm, got)[0] >= 0.0)
 
 
 def test_estimate_constants_rejects_samples_of_the_wrong_width() -> None:

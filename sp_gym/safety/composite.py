@@ -14,12 +14,14 @@ zero-superlevel set :math:`C_{full}` is forward invariant for every :math:`\epsi
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from sp_gym._jit import is_compiled
 from sp_gym._layout import N_STATS
 from sp_gym.errors import InvalidParameterError
 from sp_gym.integrate import Feedback
@@ -186,6 +188,72 @@ def feedback_policy(system: SlowFastSystem, feedback: Feedback
     return policy
 
 
+@functools.lru_cache(maxsize=64)
+def _rows_instance(barrier: Callable[..., Any], slow_jac_z: Callable[..., Any]) -> Any:
+    from sp_gym import _codegen
+
+    return _codegen.instantiate("sp_gym.safety._rows_template",
+                                {"barrier": barrier, "slow_jac_z": slow_jac_z}, {}, {})
+
+
+def row_kernels(system: SlowFastSystem) -> Any:
+    """The system's ``barrier_rows(xs, p, h, grads)`` and ``slow_jac_z_rows(xs, p, jacs)``:
+    its kernels at every row of ``xs`` in one compiled loop (:mod:`sp_gym.safety._rows_template`;
+    cached on disk, generated once per system class)."""
+    k = system.kernels
+    return _rows_instance(k.barrier, k.slow_jac_z)
+
+
+@functools.lru_cache(maxsize=64)
+def _closed_loop_instance(z_eq: Callable[..., Any], slow: Callable[..., Any],
+                          policy: Callable[..., Any]) -> Any:
+    from sp_gym import _codegen
+
+    return _codegen.instantiate("sp_gym.safety._closed_loop_template",
+                                {"z_eq": z_eq, "slow": slow, "policy": policy}, {}, {})
+
+
+def closed_loop_kernels(system: SlowFastSystem, kernel: Callable[..., Any]) -> Any:
+    """``reduced_rows`` and ``zeq_jacobian_rows`` of :mod:`sp_gym.safety._closed_loop_template`
+    for the system and a stage feedback ``kernel(x, z, a, p, params, u, stats)``: compiled
+    (and cached on disk) where every kernel is, else the same loops in Python."""
+    k = system.kernels
+    if not is_compiled(kernel):  # a closure built at run time: not worth an lru slot
+        return _closed_loop_instance.__wrapped__(k.z_eq, k.slow, kernel)
+    return _closed_loop_instance(k.z_eq, k.slow, kernel)
+
+
+def _rows(samples: Any, n_x: int, owner: str) -> np.ndarray:
+    xs = np.ascontiguousarray(np.atleast_2d(np.asarray(samples, dtype=np.float64)))
+    if xs.ndim != 2 or xs.shape[1] != n_x:
+        raise InvalidParameterError(
+            f"samples must have shape (n, {n_x}) for {owner}, got {np.shape(samples)}")
+    return xs
+
+
+def barrier_values(system: SlowFastSystem, xs: Any) -> tuple[np.ndarray, np.ndarray]:
+    """:math:`h` and :math:`\\nabla h` at each row of ``xs`` ``(n, n_x)``: ``system.barrier``
+    row by row, bit for bit, in one compiled loop (:func:`row_kernels`)."""
+    rows = _rows(xs, system.n_x, type(system).__name__)
+    h, grads = np.empty(rows.shape[0]), np.empty(rows.shape)
+    row_kernels(system).barrier_rows(rows, system.p_kernel, h, grads)
+    return h, grads
+
+
+def _policy_kernel(policy: Callable[[np.ndarray], Any], n_u: int, owner: str
+                   ) -> Callable[..., None]:
+    """A Python callable ``x -> u`` as a (Python) stage feedback kernel."""
+    def kernel(x: np.ndarray, z: np.ndarray, a: np.ndarray, p: np.ndarray, params: np.ndarray,
+               u: np.ndarray, stats: np.ndarray) -> None:
+        v = np.asarray(policy(x), dtype=np.float64).reshape(-1)
+        if v.shape != (n_u,):
+            raise InvalidParameterError(
+                f"policy(x) must return {n_u} inputs for {owner}, got shape {np.shape(v)}")
+        u[:] = v
+
+    return kernel
+
+
 def estimate_constants(system: SlowFastSystem,
                        policy: Callable[[np.ndarray], np.ndarray] | Feedback,
                        samples: np.ndarray, alpha: float, eta: float,
@@ -199,90 +267,72 @@ def estimate_constants(system: SlowFastSystem,
     best samples (kept inside :math:`C` by ``in_set``). Sampled suprema are *lower* bounds of the
     true ones, so a sampled :math:`\\bar\\epsilon` is an estimate, not a certificate.
     ``policy`` is the closed-loop input :math:`\\pi(x)`: a callable ``x -> u``, or a compiled
-    :class:`~sp_gym.integrate.Feedback` that ignores ``z`` and ``a`` (evaluated through
-    :func:`feedback_policy`: for the arm 7.5x faster than a Python ``CBFFilter`` policy was,
-    ``benchmarks/reproduce_speed.py``). :math:`\\nabla z^{eq}_\\pi` is taken by central
-    differences of step ``fd_step``.
+    :class:`~sp_gym.integrate.Feedback` that ignores ``z`` and ``a`` (its own kernel, the one
+    the integrator runs, as :func:`feedback_policy` calls it). :math:`\\nabla z^{eq}_\\pi` is
+    taken by central differences of step ``fd_step``. The system's kernels and a compiled
+    policy are evaluated over all samples in compiled loops (:func:`row_kernels`,
+    :func:`closed_loop_kernels`; the arm's 20,000 samples: ``benchmarks/reproduce_speed.py``).
     """
-    samples = np.ascontiguousarray(np.atleast_2d(np.asarray(samples, dtype=np.float64)))
+    owner = type(system).__name__
+    samples = _rows(samples, system.n_x, owner)
     n_x, n_z, n_u = system.n_x, system.n_z, system.n_u
-    if samples.ndim != 2 or samples.shape[1] != n_x:
-        raise InvalidParameterError(
-            f"samples must have shape (n, {n_x}) for {type(system).__name__}, got "
-            f"{samples.shape}")
-    # the system's kernels on preallocated buffers: the allocating, validating wrappers
-    # (system.barrier, system.z_eq, ...) cost more than the kernels at 10^5 calls
-    k, p = system.kernels, system.p_kernel
+    p = system.p_kernel
     if isinstance(policy, Feedback):
-        pi = feedback_policy(system, policy)
+        kernel, params = policy.kernel, policy.params.copy()  # the law's writable copy
     else:
-        def pi(x: np.ndarray) -> np.ndarray:
-            u = np.asarray(policy(x), dtype=np.float64).reshape(-1)
-            if u.shape != (n_u,):
-                raise InvalidParameterError(
-                    f"policy(x) must return {n_u} inputs for {type(system).__name__}, got "
-                    f"shape {np.shape(u)}")
-            return u
-    grad, zbuf, fbuf = np.empty(n_x), np.empty(n_z), np.empty(n_x)
-    steps = [np.eye(n_x)[i] * fd_step for i in range(n_x)]
+        kernel, params = _policy_kernel(policy, n_u, owner), np.zeros(0)
+    rows, loop = row_kernels(system), closed_loop_kernels(system, kernel)
+    z0, a0 = np.zeros(n_z), np.zeros(n_u)
+    u, stats, zbuf, xp = np.empty(n_u), np.zeros(N_STATS), np.empty(n_z), np.empty(n_x)
+    steps = np.eye(n_x) * fd_step  # row k: fd_step times the k-th unit vector
 
-    # a matrix constant fills its matrix at x (its value is the matrix's spectral norm, taken
-    # over all samples in one batched SVD); a vector constant returns its vector's norm
-    def f_jac_z(x: np.ndarray, out: np.ndarray) -> None:
-        k.slow_jac_z(x, p, out)
+    # each constant: its per-row values over a batch of rows (a matrix constant's value is the
+    # matrix's spectral norm, a vector constant's its vector's norm)
+    def f_jac_z(xs: np.ndarray) -> np.ndarray:
+        jacs = np.empty((xs.shape[0], n_x, n_z))
+        rows.slow_jac_z_rows(xs, p, jacs)
+        return np.linalg.norm(jacs, 2, axis=(1, 2))
 
-    def zeq_jac(x: np.ndarray, out: np.ndarray) -> None:
-        for i, e in enumerate(steps):
-            xp, xm = x + e, x - e
-            k.z_eq(xp, pi(xp), p, zbuf)
-            out[:, i] = zbuf
-            k.z_eq(xm, pi(xm), p, zbuf)
-            out[:, i] -= zbuf
-            out[:, i] /= 2 * fd_step
+    def zeq_jac(xs: np.ndarray) -> np.ndarray:
+        jacs = np.empty((xs.shape[0], n_z, n_x))
+        loop.zeq_jacobian_rows(xs, steps, fd_step, p, params, z0, a0, u, stats, xp, zbuf, jacs)
+        return np.linalg.norm(jacs, 2, axis=(1, 2))
 
-    def lh(x: np.ndarray) -> float:
-        k.barrier(x, p, grad)
-        return float(np.linalg.norm(grad))
+    def lh(xs: np.ndarray) -> np.ndarray:
+        h, grads = np.empty(xs.shape[0]), np.empty(xs.shape)
+        rows.barrier_rows(xs, p, h, grads)
+        return _row_norms(grads)
 
-    def lrs(x: np.ndarray) -> float:
-        u = pi(x)
-        k.z_eq(x, u, p, zbuf)
-        k.slow(x, zbuf, u, p, fbuf)
-        return float(np.linalg.norm(fbuf))
+    def lrs(xs: np.ndarray) -> np.ndarray:
+        out = np.empty(xs.shape)
+        loop.reduced_rows(xs, p, params, z0, a0, u, stats, zbuf, out)
+        return _row_norms(out)
 
-    def spectral(fill: Callable[[np.ndarray, np.ndarray], None], shape: tuple[int, int]
-                 ) -> tuple[np.ndarray, Callable[[np.ndarray], float]]:
-        mats = np.empty((samples.shape[0], *shape))
-        for x, m in zip(samples, mats):
-            fill(x, m)
-        one = np.empty(shape)
-
-        def at(x: np.ndarray) -> float:
-            fill(x, one)
-            return float(np.linalg.norm(one, 2))
-        return np.linalg.norm(mats, 2, axis=(1, 2)), at
-
-    def sup(vals: np.ndarray, fn: Callable[[np.ndarray], float]) -> float:
+    def sup(values: Callable[[np.ndarray], np.ndarray]) -> float:
+        vals = values(samples)
         best = float(np.max(vals))
         if refine > 0:
             from scipy.optimize import minimize
 
+            def neg(v: np.ndarray) -> float:
+                if in_set is not None and not in_set(v):
+                    return 0.0
+                return -float(values(np.ascontiguousarray(v, dtype=np.float64)[None, :])[0])
+
             for j in np.argsort(vals)[-refine:]:
-                def neg(v: np.ndarray) -> float:
-                    if in_set is not None and not in_set(v):
-                        return 0.0
-                    return -fn(v)
                 res = minimize(neg, samples[j], method="Nelder-Mead",
                                options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 400})
                 if in_set is None or in_set(res.x):
                     best = max(best, -float(res.fun))
         return best
 
-    def sup_vector(fn: Callable[[np.ndarray], float]) -> float:
-        return sup(np.array([fn(x) for x in samples]), fn)
-
     b = bounds if bounds is not None else boundary_layer_bounds(system)
     return TheoremConstants(
-        L_f=sup(*spectral(f_jac_z, (n_x, n_z))), L_h=sup_vector(lh), L_rs=sup_vector(lrs),
-        L_zeq=sup(*spectral(zeq_jac, (n_z, n_x))), L_alpha=float(alpha),
+        L_f=sup(f_jac_z), L_h=sup(lh), L_rs=sup(lrs), L_zeq=sup(zeq_jac), L_alpha=float(alpha),
         b1=b.b1, b2=b.b2, b3=b.b3, b4=b.b4, eta=float(eta), exact=exact)
+
+
+def _row_norms(vectors: np.ndarray) -> np.ndarray:
+    """The Euclidean norm of each row, as ``np.linalg.norm`` of that row gives it, bit for bit
+    (its ``sqrt(v.dot(v))``; a reduction along the rows rounds differently)."""
+    return np.sqrt(np.array([v.dot(v) for v in vectors]))
