@@ -12,9 +12,10 @@ Run from a checkout with a warm kernel cache: ``python benchmarks/reproduce_spee
   alternating fresh runs; wall-clock ratios. The output files are the same either way.
 * with ``--against OTHER_TREE`` (a checkout of an older commit, e.g. ``git worktree add
   /tmp/old <rev>``): the default command from this tree against the same from ``OTHER_TREE``
-  (through ``PYTHONPATH``), alternating fresh runs, and whether their ``summary.json`` agree
-  (but for the command and the seconds). Kernel files unchanged between the two trees share
-  the warm cache.
+  (through ``PYTHONPATH``), alternating fresh runs: wall-clock seconds, CPU seconds (all the
+  command's processes: the work, steadier than the wall clock on a noisy host) and whether their
+  ``summary.json`` agree (but for the command and the seconds). Kernel files unchanged between
+  the two trees share the warm cache.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -105,15 +107,17 @@ def reproduce(repeats: int) -> None:
 def against(other: Path, repeats: int) -> None:
     trees = {"this tree": Path(__file__).resolve().parents[1], "other tree": other.resolve()}
     walls: dict[str, list[float]] = {label: [] for label in trees}
+    cpus: dict[str, list[float]] = {label: [] for label in trees}
     summaries: dict[str, dict] = {}
     for _ in range(repeats):
         for label, tree in trees.items():
             env = {**os.environ, "PYTHONPATH": str(tree)}
             with tempfile.TemporaryDirectory() as out:
-                t = time.perf_counter()
+                t, c = time.perf_counter(), _children_cpu()
                 subprocess.run([sys.executable, "-m", "sp_gym.cli", "reproduce", "--out",
                                 str(Path(out) / "r")], check=True, capture_output=True, env=env)
                 walls[label].append(time.perf_counter() - t)
+                cpus[label].append(_children_cpu() - c)
                 summary = json.loads((Path(out) / "r" / "summary.json").read_text())
                 summary.pop("_meta")
                 summaries[label] = summary
@@ -123,6 +127,18 @@ def against(other: Path, repeats: int) -> None:
           f"{', '.join(f'{w:.1f}' for w in new)} s, {other} {', '.join(f'{w:.1f}' for w in old)}"
           f" s: ratio of medians {statistics.median(new) / statistics.median(old):.2f}; "
           f"summaries {'identical' if same else 'DIFFER'}")
+    # CPU seconds (user + system, every process of the command): the work done, which the
+    # host's scheduling noise (two cores, steal time) moves far less than the wall clock
+    cn, co = cpus["this tree"], cpus["other tree"]
+    print(f"  CPU seconds: this tree {', '.join(f'{c:.1f}' for c in cn)}, {other} "
+          f"{', '.join(f'{c:.1f}' for c in co)}: ratio of medians "
+          f"{statistics.median(cn) / statistics.median(co):.2f}")
+
+
+def _children_cpu() -> float:
+    """User + system CPU seconds of this process's finished children (and theirs)."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def main() -> None:
