@@ -15,7 +15,8 @@ Run from a checkout with a warm kernel cache: ``python benchmarks/reproduce_spee
   (through ``PYTHONPATH``), alternating fresh runs: wall-clock seconds, CPU seconds (all the
   command's processes: the work, steadier than the wall clock on a noisy host) and whether their
   ``summary.json`` agree (but for the command and the seconds). Kernel files unchanged between
-  the two trees share the warm cache.
+  the two trees share the warm cache. With ``--jobs``: each sweep's and the constants' CPU
+  seconds instead, every job in turn in one fresh process per tree (the figures left out).
 """
 
 from __future__ import annotations
@@ -135,6 +136,43 @@ def against(other: Path, repeats: int) -> None:
           f"{statistics.median(cn) / statistics.median(co):.2f}")
 
 
+#: One process running every sweep and constants job of ``sp-gym reproduce`` one after another
+#: (no figures): the CPU seconds of each, as one line of JSON.
+_JOBS_SCRIPT = """
+import json, time
+from sp_gym import reproduce as r
+out = {}
+for job in [j for n in ("toy", "arm", "optimizer") for j in r._JOBS[n]]:
+    t = time.process_time()
+    r._run_job(job, ".", lambda text: None)
+    out["/".join(str(p) for p in job if p is not None)] = time.process_time() - t
+print(json.dumps(out))
+"""
+
+
+def jobs_against(other: Path, repeats: int) -> None:
+    """Each reproduce job's CPU seconds, this tree against ``other``: alternating fresh
+    processes, one job after another in each; medians and their ratio per job."""
+    trees = {"this tree": Path(__file__).resolve().parents[1], "other tree": other.resolve()}
+    cpu: dict[str, list[dict[str, float]]] = {label: [] for label in trees}
+    for _ in range(repeats):
+        for label, tree in trees.items():
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            with tempfile.TemporaryDirectory() as work:
+                res = subprocess.run([sys.executable, "-c", _JOBS_SCRIPT], check=True,
+                                     capture_output=True, text=True, env=env, cwd=work)
+            cpu[label].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    print(f"reproduce's jobs, CPU seconds, medians of {repeats} alternating processes each "
+          f"(this tree / {other}):")
+    totals = {label: [sum(run.values()) for run in runs] for label, runs in cpu.items()}
+    for job in cpu["this tree"][0]:
+        a = statistics.median(run[job] for run in cpu["this tree"])
+        b = statistics.median(run[job] for run in cpu["other tree"])
+        print(f"  {job:16s} {a:6.2f} / {b:6.2f}: ratio {a / b:.2f}")
+    a, b = statistics.median(totals["this tree"]), statistics.median(totals["other tree"])
+    print(f"  {'all':16s} {a:6.2f} / {b:6.2f}: ratio {a / b:.2f}")
+
+
 def _children_cpu() -> float:
     """User + system CPU seconds of this process's finished children (and theirs)."""
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -148,9 +186,11 @@ def main() -> None:
     ap.add_argument("--skip-reproduce", action="store_true")
     ap.add_argument("--against", type=Path, default=None, metavar="OTHER_TREE",
                     help="only time the default command against the same from OTHER_TREE")
+    ap.add_argument("--jobs", action="store_true",
+                    help="with --against: each job's CPU seconds instead of the whole command")
     args = ap.parse_args()
     if args.against is not None:
-        against(args.against, args.repeats)
+        (jobs_against if args.jobs else against)(args.against, args.repeats)
         return
     constants(args.samples, args.repeats)
     if not args.skip_reproduce:
