@@ -83,7 +83,8 @@ def simulate(system: SlowFastSystem, eps: float, feedback: Feedback, y0: ArrayLi
             f"simulate: stop_below must be finite or None, got {stop_below!r}")
     it = Integrator(system, eps, dt, substeps, feedback, rtol=rtol, atol=atol)
     it.y[:] = np.asarray(y0, dtype=np.float64)
-    a = np.zeros(system.n_u) if action is None else np.asarray(action, dtype=np.float64)
+    a = (np.zeros(system.n_u) if action is None
+         else np.ascontiguousarray(action, dtype=np.float64))
     n = int(round(horizon / dt))
     t = dt * np.arange(n + 1)
     ys = np.empty((n + 1, it.y.shape[0]))

@@ -468,7 +468,7 @@ def test_arm_wide_start_distribution_is_safe_and_covers_the_swing() -> None:
     for seed in range(300):
         obs, info = env.reset(seed=seed)
         y = env.unwrapped.integrator.y
-        system.kernels.constraint_values(y[:4], system.p, margins)
+        system.kernels.constraint_values(y[:4], system.p_kernel, margins)
         assert margins.min() >= 0.0 and info["min_margin"] >= 0.0
         assert np.all(y[2:] == 0.0)  # at rest, no current
         q.append(y[:2].copy())
@@ -506,7 +506,7 @@ def test_arm_start_mixture_draws_each_component_with_its_probability() -> None:
         else:  # wide component: inside its widths, safe, at rest
             n_wide += 1
             assert 0.0 <= y[0] <= 3.1 and abs(y[1]) <= 1.3
-            system.kernels.constraint_values(y[:4], system.p, margins)
+            system.kernels.constraint_values(y[:4], system.p_kernel, margins)
             assert margins.min() >= 0.0
     # binomial(400, 0.3): mean 120, sd 9.2
     assert 90 <= n_wide <= 150
@@ -592,3 +592,42 @@ def test_rtol_atol_arguments_equal_set_tolerances() -> None:
 def test_bad_tolerances_are_clear_errors(env_id: str, kwargs: dict, name: str) -> None:
     with pytest.raises(InvalidParameterError, match=name):
         gym.make(env_id, **kwargs)
+
+
+def test_a_strided_action_reaches_the_stepper_contiguous() -> None:
+    # a column of a batch is a strided view: passed on as it is, it would be a new argument
+    # type of the compiled stepper, compiled afresh (the arm's: half a minute)
+    batch = np.array([[10.0, -5.0], [7.0, 3.0], [0.5, -2.0]])
+    column = batch[:2, 0]  # (10.0, 7.0), every other float of the batch
+    assert not column.flags.c_contiguous
+    envs = [gym.make("sp_gym/ArmMotor-v0") for _ in range(2)]
+    for env in envs:
+        env.reset(seed=3)
+    stepper = envs[0].unwrapped.integrator.stepper
+    envs[0].step(np.ascontiguousarray(column))  # the contiguous signature, compiled or cached
+    known = list(stepper.signatures)
+    obs, *_ = envs[0].step(column)
+    assert list(stepper.signatures) == known
+    envs[1].step(np.ascontiguousarray(column))
+    obs_ref, *_ = envs[1].step(np.ascontiguousarray(column))
+    np.testing.assert_array_equal(obs, obs_ref)
+    assert np.array_equal(envs[0].unwrapped.last_action, column)
+
+
+def test_a_transposed_batch_of_actions_reaches_the_batch_stepper_contiguous() -> None:
+    venvs = [gym.make_vec("sp_gym/ArmMotor-v0", num_envs=3,
+                          vectorization_mode="vector_entry_point") for _ in range(2)]
+    for venv in venvs:
+        venv.reset(seed=4)
+    actions = np.array([[10.0, 7.0, 0.5], [-5.0, 3.0, -2.0]]).T  # (3, 2), Fortran order
+    assert not actions.flags.c_contiguous
+    lanes = venvs[0].unwrapped._lanes[0]  # the arm's lane stepper (its SIMD fast path)
+    venvs[0].step(np.ascontiguousarray(actions))
+    venvs[1].step(np.ascontiguousarray(actions))
+    known = list(lanes.signatures)
+    obs, *_ = venvs[0].step(actions)
+    assert list(lanes.signatures) == known
+    obs_ref, *_ = venvs[1].step(np.ascontiguousarray(actions))
+    np.testing.assert_array_equal(obs, obs_ref)
+    for venv in venvs:
+        venv.close()

@@ -101,10 +101,10 @@ def test_arm_matches_reference_rhs(rm, params):
     rng = np.random.default_rng(RNG_SEED)
     for _ in range(50):
         x, z, u = _random_x(system, rng), _random_z(system, rng), _random_u(system, rng)
-        m11, m12, m22 = arm_mod.mass_matrix(x[1], system.p)
+        m11, m12, m22 = arm_mod.mass_matrix(x[1], system.p_kernel)
         np.testing.assert_allclose([[m11, m12], [m12, m22]], rm.arm_mass_matrix(x[:2], **ref),
                                    rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(arm_mod.gravity(x[0], x[1], system.p),
+        np.testing.assert_allclose(arm_mod.gravity(x[0], x[1], system.p_kernel),
                                    rm.arm_gravity(x[:2], **ref), rtol=1e-12, atol=1e-12)
         eps = 1.0
         f_ref = rm.arm_rhs(np.concatenate([x, z]), u, eps, **ref)
@@ -126,7 +126,7 @@ def test_arm_slow_jac_z_matches_reference_jacobian(rm):
     for _ in range(20):
         x, z, u = _random_x(system, rng), _random_z(system, rng), _random_u(system, rng)
         b = np.empty((4, 2))
-        system.kernels.slow_jac_z(x, system.p, b)
+        system.kernels.slow_jac_z(x, system.p_kernel, b)
         jac = rm.arm_jac(np.concatenate([x, z]), u, 0.1)
         np.testing.assert_allclose(b, jac[:4, 4:], rtol=1e-12, atol=1e-14)
 
@@ -285,7 +285,7 @@ def test_constraint_gradients(system):
         fd = _fd_jac(lambda xx: system.constraints(xx)[0], x)
         np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-7)
         cv = np.empty(system.n_constraints)
-        system.kernels.constraint_values(x, system.p, cv)  # the value-only kernel agrees
+        system.kernels.constraint_values(x, system.p_kernel, cv)  # the value-only kernel agrees
         np.testing.assert_array_equal(cv, vals)
 
 
@@ -320,7 +320,7 @@ def test_arm_fused_barrier_equals_soft_min_of_hocbf_values():
     for x in _arm_barrier_points(rng):
         hj = np.empty(n_c)
         gj = np.empty((n_c, 4))
-        arm_mod.hocbf_values(x, system.p, hj, gj)
+        arm_mod.hocbf_values(x, system.p_kernel, hj, gj)
         g_ref = np.empty(4)
         h_ref = barriers.soft_min(hj, gj, system.params.rho, g_ref)
         h, grad = system.barrier(x)
@@ -341,20 +341,20 @@ def test_arm_hocbf_values_gradient_and_constraint_hessians():
 
     def lifted(xx):
         hj = np.empty(n_c)
-        arm_mod.hocbf_values(xx, system.p, hj, np.empty((n_c, 4)))
+        arm_mod.hocbf_values(xx, system.p_kernel, hj, np.empty((n_c, 4)))
         return hj
 
     def grad_q(qq):
         val, g2, h2 = np.empty(n_c), np.empty((n_c, 2)), np.empty((n_c, 2, 2))
-        arm_mod.constraints_q(qq[0], qq[1], system.p, val, g2, h2)
+        arm_mod.constraints_q(qq[0], qq[1], system.p_kernel, val, g2, h2)
         return g2
 
     for x in _arm_barrier_points(rng)[:15]:
         hj, gj = np.empty(n_c), np.empty((n_c, 4))
-        arm_mod.hocbf_values(x, system.p, hj, gj)
+        arm_mod.hocbf_values(x, system.p_kernel, hj, gj)
         np.testing.assert_allclose(gj, _fd_jac(lifted, x), rtol=1e-6, atol=1e-6)
         val, g2, h2 = np.empty(n_c), np.empty((n_c, 2)), np.empty((n_c, 2, 2))
-        arm_mod.constraints_q(x[0], x[1], system.p, val, g2, h2)
+        arm_mod.constraints_q(x[0], x[1], system.p_kernel, val, g2, h2)
         fd_h = _fd_jac(lambda qq: grad_q(qq).ravel(), x[:2]).reshape(n_c, 2, 2)
         np.testing.assert_allclose(h2, fd_h, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(h2, np.swapaxes(h2, 1, 2), rtol=0, atol=1e-14)
@@ -366,7 +366,7 @@ def test_slow_jac_z_matches_finite_differences(system):
     for _ in range(20):
         x, z, u = _random_x(system, rng), _random_z(system, rng), _random_u(system, rng)
         b = np.empty((system.n_x, system.n_z))
-        system.kernels.slow_jac_z(x, system.p, b)
+        system.kernels.slow_jac_z(x, system.p_kernel, b)
         fd = _fd_jac(lambda zz, x=x, u=u: system.slow(x, zz, u), z)
         np.testing.assert_allclose(b, fd, rtol=1e-7, atol=1e-8)
         # f is affine in z: f(x, z, u) - B z does not depend on z
@@ -596,3 +596,17 @@ def test_wrong_shapes_raise_and_systems_pickle(system):
     np.testing.assert_array_equal(clone.slow(x, z, u), system.slow(x, z, u))
     assert system != type(system)(type(system.params)(**{
         "toy": {"beta": 2.0}, "arm": {"m": 0.6}, "optimizer": {"gamma": 3.0}}[system.name]))
+
+
+def test_the_system_wrappers_pass_a_strided_state_on_contiguous() -> None:
+    # a column of a batch of states is a strided view: passed on as it is, it would be a new
+    # argument type of every kernel it reaches, compiled afresh
+    arm = ArmSystem()
+    states = np.array([[0.3, 1.0], [0.2, 0.5], [0.1, -0.2], [0.0, 0.4]])
+    x = states[:, 0]
+    assert not x.flags.c_contiguous
+    h_ref, g_ref = arm.barrier(np.ascontiguousarray(x))
+    known = list(arm.kernels.barrier.signatures)
+    h, g = arm.barrier(x)
+    assert list(arm.kernels.barrier.signatures) == known
+    assert h == h_ref and np.array_equal(g, g_ref)

@@ -353,7 +353,9 @@ class SlowFastEnv(gym.Env[np.ndarray, np.ndarray]):
             raise InvalidActionError(
                 f"{type(self).__name__}: action must be finite, got {action!r}"
             )
-        return a
+        # contiguous: a strided action (a column of a batch) would be a new argument type of the
+        # stepper, compiled afresh (the arm's: half a minute)
+        return np.ascontiguousarray(a)
 
     def prepare_state(self, y: np.ndarray, eps: float) -> np.ndarray:
         """Hook: adjust a reset state (e.g. the reduced model making ``z`` algebraic)."""

@@ -367,7 +367,9 @@ class SlowFastVectorEnv(VectorEnv):
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset is not None:
             self._refuse_step()
-        A = np.asarray(actions, dtype=np.float64)
+        # C-contiguous: a transposed or strided batch would be a new argument type of the
+        # batch stepper, compiled afresh
+        A = np.ascontiguousarray(actions, dtype=np.float64)
         shape = (self.num_envs, self.system.n_u)
         if A.shape != shape:
             if self.system.n_u == 1 and A.shape == (self.num_envs,):

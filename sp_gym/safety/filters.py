@@ -471,7 +471,7 @@ class CBFFilter:
 
     def __call__(self, x: Any, u_des: Any) -> FilterResult:
         a, b = self.condition(x)
-        ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
+        ud = np.ascontiguousarray(u_des, dtype=np.float64).reshape(-1)
         if ud.shape != (self.system.n_u,):
             raise InvalidParameterError(
                 f"u_des must have shape ({self.system.n_u},), got {np.shape(u_des)}")
@@ -643,7 +643,7 @@ class OSQPFilter:
         return dense[rows, cols]
 
     def __call__(self, x: Any, u_des: Any) -> FilterResult:
-        ud = np.asarray(u_des, dtype=np.float64).reshape(-1)
+        ud = np.ascontiguousarray(u_des, dtype=np.float64).reshape(-1)
         n_u = self.system.n_u
         if ud.shape != (n_u,):
             raise InvalidParameterError(f"u_des must have shape ({n_u},), got {np.shape(u_des)}")

@@ -324,7 +324,9 @@ class SlowFastSystem(ABC):
 
     # -- allocating convenience wrappers (validate shapes; not for hot loops) --------------------
     def _vec(self, v: Any, n: int, what: str) -> np.ndarray:
-        a = np.asarray(v, dtype=np.float64).reshape(-1)
+        # contiguous: a strided view (a column, x[::2]) would be a new argument type for every
+        # kernel it reaches, compiled afresh (the arm's stepper: half a minute)
+        a = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
         if a.shape != (n,):
             raise InvalidParameterError(
                 f"{type(self).__name__}: {what} must have shape ({n},), got shape {np.shape(v)}"
