@@ -232,7 +232,7 @@ def _reference_constants(system, policy, samples, fd_step=1e-6):
     lf, lh, lrs, lzeq = [], [], [], []
     for x in samples:
         bmat = np.empty((n_x, system.n_z))
-        system.kernels.slow_jac_z(x, system.p, bmat)
+        system.kernels.slow_jac_z(x, system.p_kernel, bmat)
         lf.append(np.linalg.norm(bmat, 2))
         lh.append(np.linalg.norm(system.barrier(x)[1]))
         lrs.append(np.linalg.norm(system.reduced(x, policy(x))))

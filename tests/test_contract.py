@@ -81,7 +81,7 @@ def test_system_declares_the_api(env_id, env_id_registered) -> None:
 @pytest.mark.parametrize("env_id", CONTRACT_IDS)
 def test_reduced_model_and_derived_kernels(env_id, env_id_registered) -> None:
     env = gym.make(env_id_registered(env_id)).unwrapped
-    system, k, p = env.system, type(env.system).kernels, env.system.p
+    system, k, p = env.system, type(env.system).kernels, env.system.p_kernel
     n_x, n_z, n_c = system.n_x, system.n_z, system.n_constraints
     for i, (y, a) in enumerate(zip(_states(env, 12, 0), _actions(env.action_space, 12, 1))):
         x, z, u = y[:n_x], y[n_x:], a.astype(np.float64)

@@ -134,7 +134,8 @@ def test_toy_feedback_is_the_closed_form_qp() -> None:
     fb = ex.toy_feedback()
     u = np.empty(1)
     for x in np.concatenate([np.linspace(-1.2, 1.2, 49), [0.0, 0.4297, -0.4297, 0.9 ** 0.5]]):
-        fb.kernel(np.array([x]), np.zeros(1), np.zeros(1), toy.p, fb.params.copy(), u, np.zeros(8))
+        fb.kernel(np.array([x]), np.zeros(1), np.zeros(1), toy.p_kernel, fb.params.copy(), u,
+                  np.zeros(8))
         assert u[0] == pytest.approx(toy_qp(float(x)), abs=1e-12), x
 
 

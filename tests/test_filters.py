@@ -713,8 +713,8 @@ def test_fused_filter_feedback_equals_the_unfused_one(method):
     for _ in range(300):
         x = np.array([rng.uniform(0, 3), rng.uniform(-1.5, 1.5), *rng.normal(0, 2, 2)])
         a = rng.uniform(-60, 60, 2)
-        fb.kernel(x, z, a, arm.p, fp1, u1, s1)
-        unfused(x, z, a, arm.p, fp2, u2, s2)
+        fb.kernel(x, z, a, arm.p_kernel, fp1, u1, s1)
+        unfused(x, z, a, arm.p_kernel, fp2, u2, s2)
         np.testing.assert_array_equal(u1, u2)
     np.testing.assert_array_equal(s1, s2)
     assert s1[1] > 0  # some evaluations intervened

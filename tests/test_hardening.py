@@ -294,7 +294,7 @@ def test_stage_feedback_with_bounds_is_bit_identical_unbounded_when_inactive() -
         outs = []
         for fb in (plain, wide):
             u = np.empty(2)
-            fb.kernel(x, np.zeros(2), a, arm.p, fb.params.copy(), u, np.zeros(8))
+            fb.kernel(x, np.zeros(2), a, arm.p_kernel, fb.params.copy(), u, np.zeros(8))
             outs.append(u)
         np.testing.assert_array_equal(outs[0], outs[1])
 

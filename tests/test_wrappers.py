@@ -514,7 +514,7 @@ def test_pd_nominal_kernel_is_the_paper_pd() -> None:
         x = np.concatenate([rng.uniform(-1, 4, 2), rng.normal(size=2) * 3])
         a = rng.normal(size=2)
         out = np.empty(2)
-        pd_nominal(x, a, system.p, np.array(PAPER_PD), out)
+        pd_nominal(x, a, system.p_kernel, np.array(PAPER_PD), out)
         np.testing.assert_allclose(out, rm.arm_pd_voltage(x) + a, rtol=1e-13, atol=1e-12)
 
 
@@ -669,7 +669,7 @@ def _held_pd_run(method: str, steps: int, rtol: float | None) -> tuple[np.ndarra
     u = np.empty(2)
     xs, margins = [], []
     for _ in range(steps):
-        pd_voltage(base.integrator.x, np.array([math.pi, 0.0]), 10.0, 4.0, base.system.p, u)
+        pd_voltage(base.integrator.x, np.array([math.pi, 0.0]), 10.0, 4.0, base.system.p_kernel, u)
         _, _, _, _, info = env.step(u)
         xs.append(base.x)
         margins.append(info["min_margin"])
