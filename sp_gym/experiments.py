@@ -227,12 +227,12 @@ def arm_constants(method: str = "half_sontag", sigma: float = 0.1, kp: float = 1
     """Theorem 1's constants for the arm, estimated over samples of :math:`C`."""
     arm = ArmSystem()
     samples = sample_arm_safe_set(n_samples, seed)
-    # the closed loop's own compiled kernel (arm_policy's law, the one simulate() runs)
     barrier, p, grad = arm.kernels.barrier, arm.p_kernel, np.empty(arm.n_x)
 
     def in_set(x: np.ndarray) -> bool:  # arm.barrier(x)[0] >= 0, without its checks
         return bool(barrier(x, p, grad) >= 0.0)
 
+    # the closed loop's own compiled kernel (arm_policy's law, the one simulate() runs)
     return estimate_constants(arm, arm_feedback(method, sigma, kp, kd), samples,
                               arm.default_alpha, arm.default_eta, refine=refine,
                               in_set=in_set)

@@ -325,7 +325,7 @@ class SlowFastSystem(ABC):
     # -- allocating convenience wrappers (validate shapes; not for hot loops) --------------------
     def _vec(self, v: Any, n: int, what: str) -> np.ndarray:
         # contiguous: a strided view (a column, x[::2]) would be a new argument type for every
-        # kernel it reaches, compiled afresh (the arm's stepper: half a minute)
+        # kernel it reaches, each compiled afresh
         a = np.ascontiguousarray(v, dtype=np.float64).reshape(-1)
         if a.shape != (n,):
             raise InvalidParameterError(
