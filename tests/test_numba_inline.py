@@ -71,7 +71,10 @@ def _build() -> types.ModuleType:
 
 def _assembly(dispatcher: object) -> str:
     (asm,) = dispatcher.inspect_asm().values()  # type: ignore[attr-defined]
-    return re.sub(r"_ZN[0-9A-Za-z_$]+", "SYM", asm)  # mangled names carry per-process ids
+    asm = re.sub(r"_ZN[0-9A-Za-z_$]+", "SYM", asm)  # mangled names carry per-process ids
+    # and so does the length of a constant named after one (numba's ".const.missing
+    # Environment: <mangled name>" string): 179 or 180 bytes as the ids gain a digit
+    return re.sub(r'(\.size\t"[^"]*SYM[^"]*"), \d+', r"\1, N", asm)
 
 
 def test_the_fix_is_installed_on_import_of_sp_gym() -> None:
