@@ -299,9 +299,7 @@ def estimate_constants(system: SlowFastSystem,
         return np.linalg.norm(jacs, 2, axis=(1, 2))
 
     def lh(xs: np.ndarray) -> np.ndarray:
-        h, grads = np.empty(xs.shape[0]), np.empty(xs.shape)
-        rows.barrier_rows(xs, p, h, grads)
-        return _row_norms(grads)
+        return _row_norms(barrier_values(system, xs)[1])
 
     def lrs(xs: np.ndarray) -> np.ndarray:
         out = np.empty(xs.shape)
