@@ -14,6 +14,15 @@ from __future__ import annotations
 
 import os
 
+# Bytecode is written by this session's xdist workers and every process a test starts, even
+# where PYTHONDONTWRITEBYTECODE=1 (set on this project's machines; this process itself: see
+# `sys.dont_write_bytecode` below). The README's test command installs without byte-compiling
+# (pip --no-compile: 81 s instead of 182 s for the test extras, torch's and Ray's thousands of
+# modules), so the session writes the bytecode of what it imports, once (about 14 s for torch,
+# SB3, Ray, scipy and the rest), and the processes after it load it; with the variable set each
+# of them would compile its imports again (19 s against 7 s for that set).
+os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
+
 # Must happen before anything imports pygame (check_env renders every render mode).
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
@@ -43,10 +52,11 @@ import sp_gym
 from sp_gym import registry
 
 # pytest keeps its assertion-rewritten test modules as .pyc files in tests/__pycache__ unless
-# bytecode writing is off. With PYTHONDONTWRITEBYTECODE=1 (set on this project's machines) every
-# run, and every xdist worker of a run, parsed and rewrote all test files again: about 4 s of
-# each worker's 12 s collection. pytest reads the flag per module, after this conftest.
+# bytecode writing is off. With PYTHONDONTWRITEBYTECODE=1 every run, and every xdist worker of a
+# run, parsed and rewrote all test files again: about 4 s of each worker's 12 s collection.
+# pytest reads the flag per module, after this conftest.
 sys.dont_write_bytecode = False
+
 
 
 @pytest.fixture(autouse=True)
