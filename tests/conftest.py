@@ -3,7 +3,7 @@
 * headless rendering (SDL dummy drivers, set before pygame can be imported);
 * the independent reference models (``tests/reference_models.py``) as the fixture ``rm``;
 * the accuracy cases (system, initial state, piecewise-constant input sequence) and a
-  session-wide cache of their reference solutions, so that the slow Radau / event-based
+  session-wide cache of their reference solutions, so that the stiff (LSODA) / event-based
   reference runs once per case even when several test files compare against it;
 * the per-env tables, derived from :mod:`sp_gym.registry` (:data:`BUILTIN_IDS`,
   :data:`CONTRACT_IDS`), and the worked example of ``docs/custom_system.md``

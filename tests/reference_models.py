@@ -14,11 +14,16 @@ Systems (state ``y = [x, z]``, slow part first):
 
 ``eps = 0`` always means the reduced model: the fast state is algebraic, ``z = z_eq(x, input)``.
 
-Integration (``rollout`` / ``closed_loop``) uses ``scipy.integrate.solve_ivp`` (Radau,
-rtol 1e-10, atol 1e-12 by default).  The plant's projected flow has a kink at ``lam = 0``; it is
-integrated mode by mode with terminal events (see ``_plant_hybrid``), never by Radau across the
-kink.  The same holds for the reduced plant ``x' = u*(x, pi_des)``, whose right-hand side has a
-kink where the QP constraint becomes active.
+Integration uses ``scipy.integrate.solve_ivp`` with a stiff method at rtol 1e-10, atol 1e-12 by
+default: ``rollout`` (piecewise-constant inputs, analytic Jacobians) LSODA (ODEPACK's BDF with
+stiffness detection, compiled), ``closed_loop`` (feedback at the solver's stages,
+finite-difference Jacobians) Radau.  On the accuracy cases of the tests (arm, toy and plant at
+eps 1e-4 to 1e-2) LSODA's rollouts agree with Radau's to within 2e-10 relative and take 0.2-0.6 s
+against Radau's 6-16 s (``test_reference_models.py`` checks the agreement).  The plant's
+projected flow has a kink at ``lam = 0``; it is integrated mode by mode with terminal events
+(see ``_plant_hybrid``), never across the kink.  The same holds for the reduced plant
+``x' = u*(x, pi_des)``, whose right-hand side has a kink where the QP constraint becomes
+active.
 
 Every physical / design parameter is a keyword argument whose default is the value of
 ``DESIGN.md``.  ``rollout`` and ``closed_loop`` take them as a ``params`` dict, validated against
@@ -840,7 +845,7 @@ def rollout(
     eps: float,
     *,
     params: dict[str, Any] | None = None,
-    method: str = "Radau",
+    method: str = "LSODA",
     rtol: float = 1e-10,
     atol: float = 1e-12,
     max_step: float = np.inf,

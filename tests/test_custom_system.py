@@ -2,7 +2,7 @@
 guide alone (``examples/dc_motor_cart.py``), against independent references.
 
 * the guide's ``python`` blocks are the example file (so following the guide builds this file);
-* its trajectory equals ``scipy.integrate.solve_ivp`` (Radau, rtol 1e-10) of the model written
+* its trajectory equals ``scipy.integrate.solve_ivp`` (LSODA, rtol 1e-10) of the model written
   out independently here, after 1 s of a fixed piecewise-constant voltage (DESIGN 3: 1e-6
   relative), for several ``eps`` and for the reduced model (``eps = 0``);
 * the tools work on it with no change outside its file: ``violation_rates`` (the filter keeps
@@ -65,10 +65,7 @@ def _rhs_reduced(v_in: float):
     return f
 
 
-# the stiff cases (5-8 s each: the Radau reference at 1e-10) are slow; 0.1 and 0.0 stay in the
-# quick loop
-@pytest.mark.parametrize("eps", [0.1, pytest.param(0.01, marks=pytest.mark.slow),
-                                 pytest.param(1e-3, marks=pytest.mark.slow), 0.0])
+@pytest.mark.parametrize("eps", [0.1, 0.01, 1e-3, 0.0])
 def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
     """1 s of a voltage held for 50 ms pieces, from a moving start with a current off
     equilibrium: the env's state at every piece boundary within 1e-6 relative."""
@@ -84,7 +81,7 @@ def test_trajectory_matches_solve_ivp(example, eps: float) -> None:
         for _ in range(5):
             obs, *_ = env.step(np.array([volt], dtype=np.float32))
         rhs = _rhs(eps, volt) if eps > 0 else _rhs_reduced(volt)
-        sol = solve_ivp(rhs, (0.0, 0.05), y_ref, method="Radau", rtol=1e-10, atol=1e-12)
+        sol = solve_ivp(rhs, (0.0, 0.05), y_ref, method="LSODA", rtol=1e-10, atol=1e-12)
         y_ref = sol.y[:, -1]
         got = env.integrator.y if eps > 0 else env.integrator.y[:2]
         worst = max(worst, float(np.linalg.norm(got - y_ref) / np.linalg.norm(y_ref)))

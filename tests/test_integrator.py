@@ -2,10 +2,10 @@
 
 The key acceptance: after 1 s of a fixed piecewise-constant input sequence, the package's
 ``Integrator`` with the env defaults (dt = 0.01; minimal sub-steps arm 5, toy 2, plant 2, raised
-by ``n_substeps`` for small eps) agrees with
-``reference_models.rollout`` (Radau, rtol 1e-10, atol 1e-12; the plant's projected flow and the
-reduced plant's QP switch integrated mode by mode with events) to 1e-6 relative, for every
-system and eps in {1e-4, 1e-3, 1e-2, 1e-1}, and for eps = 0 (the reduced model).
+by ``n_substeps`` for small eps) agrees with ``reference_models.rollout`` (LSODA, rtol 1e-10,
+atol 1e-12, cross-checked against Radau in ``test_reference_models.py``; the plant's projected
+flow and the reduced plant's QP switch integrated mode by mode with events) to 1e-6 relative,
+for every system and eps in {1e-4, 1e-3, 1e-2, 1e-1}, and for eps = 0 (the reduced model).
 
 The input pieces last 50 ms (the env steps at its default dt = 0.01 with each piece repeated
 five times): the reference's cost is dominated by the stiff transient after each input jump, so

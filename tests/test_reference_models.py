@@ -255,6 +255,28 @@ def test_radau_matches_dop853_non_stiff(system, y0, inputs):
     assert np.max(np.abs(Yr[-1] - Yr[0])) > 0.1  # something happened
 
 
+@pytest.mark.parametrize(
+    "system,y0,low,high,eps",
+    [
+        ("arm", [0.3, 0.1, 0.0, 0.0, 0.0, 0.0], -20.0, 20.0, 1e-4),
+        ("toy", [0.2, 0.1], -1.0, 1.0, 1e-4),
+        ("plant", [0.3, 0.0, 0.0], -6.0, 2.0, 1e-3),
+    ],
+)
+def test_lsoda_rollout_matches_radau_where_stiff(system, y0, low, high, eps):
+    """``rollout``'s default stiff method (LSODA) against Radau, both at rtol 1e-10, on the
+    accuracy cases' kind of input (pieces of 20 ms, a stiff transient at every jump) at a small
+    eps: the agreement is far inside the tests' 1e-6 acceptance."""
+    n_u = 2 if system == "arm" else 1
+    inputs = np.random.default_rng(3).uniform(low, high, size=(10, n_u))
+    if n_u == 1:
+        inputs = inputs[:, 0]
+    Yl = rm.rollout(system, y0, inputs, 0.02, eps)
+    Yr = rm.rollout(system, y0, inputs, 0.02, eps, method="Radau")
+    assert _rel(Yl, Yr) < 1e-8
+    assert np.max(np.abs(Yl[-1] - Yl[0])) > 1e-2  # something happened
+
+
 def test_arm_full_approaches_reduced_as_eps_to_zero():
     y0 = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
     U = _U_ARM[:6]
