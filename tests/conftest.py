@@ -58,7 +58,6 @@ from sp_gym import registry
 sys.dont_write_bytecode = False
 
 
-
 @pytest.fixture(autouse=True)
 def _sigint_unchanged(request: pytest.FixtureRequest) -> Iterator[None]:
     """A test must leave the process's SIGINT handler as it found it: an ignored SIGINT is

@@ -255,24 +255,15 @@ def test_radau_matches_dop853_non_stiff(system, y0, inputs):
     assert np.max(np.abs(Yr[-1] - Yr[0])) > 0.1  # something happened
 
 
-@pytest.mark.parametrize(
-    "system,y0,low,high,eps",
-    [
-        ("arm", [0.3, 0.1, 0.0, 0.0, 0.0, 0.0], -20.0, 20.0, 1e-4),
-        ("toy", [0.2, 0.1], -1.0, 1.0, 1e-4),
-        ("plant", [0.3, 0.0, 0.0], -6.0, 2.0, 1e-3),
-    ],
-)
-def test_lsoda_rollout_matches_radau_where_stiff(system, y0, low, high, eps):
-    """``rollout``'s default stiff method (LSODA) against Radau, both at rtol 1e-10, on the
-    accuracy cases' kind of input (pieces of 20 ms, a stiff transient at every jump) at a small
-    eps: the agreement is far inside the tests' 1e-6 acceptance."""
-    n_u = 2 if system == "arm" else 1
-    inputs = np.random.default_rng(3).uniform(low, high, size=(10, n_u))
-    if n_u == 1:
-        inputs = inputs[:, 0]
-    Yl = rm.rollout(system, y0, inputs, 0.02, eps)
-    Yr = rm.rollout(system, y0, inputs, 0.02, eps, method="Radau")
+@pytest.mark.parametrize(("name", "eps"), [("arm", 1e-4), ("toy", 1e-4), ("plant", 1e-3)])
+def test_lsoda_rollout_matches_radau_where_stiff(name, eps, cases):
+    """``rollout``'s default stiff method (LSODA) against Radau, both at rtol 1e-10, from an
+    accuracy case's start with its kind of input (here 10 pieces of 20 ms, a stiff transient at
+    every jump) at a small eps: the agreement is far inside the tests' 1e-6 acceptance."""
+    case = cases[name]
+    inputs = case.pieces(seed=3, n=10)
+    Yl = rm.rollout(name, case.y0, inputs, 0.02, eps)
+    Yr = rm.rollout(name, case.y0, inputs, 0.02, eps, method="Radau")
     assert _rel(Yl, Yr) < 1e-8
     assert np.max(np.abs(Yl[-1] - Yl[0])) > 1e-2  # something happened
 
