@@ -249,7 +249,7 @@ _U_PLANT = np.r_[[-3.0] * 3, [2.0] * 2, [-3.0] * 2, [2.0] * 3]
     ],
 )
 def test_radau_matches_dop853_non_stiff(system, y0, inputs):
-    Yr = rm.rollout(system, y0, inputs, 0.1, 0.5)
+    Yr = rm.rollout(system, y0, inputs, 0.1, 0.5, method="Radau")  # rollout's default: LSODA
     Yd = rm.rollout(system, y0, inputs, 0.1, 0.5, method="DOP853", rtol=1e-12, atol=1e-14)
     assert _rel(Yr, Yd) < 1e-8
     assert np.max(np.abs(Yr[-1] - Yr[0])) > 0.1  # something happened
