@@ -1,7 +1,7 @@
 """Training throughput: SB3 PPO on Pendulum-v1 against train.py's PPO on the arm, in one run.
 
     PYTHONPATH=. python benchmarks/train_throughput.py [--timesteps 20480] [--repeats 2] \
-        [--n-envs 16] [--n-steps 128]
+        [--n-envs 16] [--n-steps 128] [--against /tmp/base18]
 
 Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) for:
 
@@ -23,9 +23,13 @@ Prints env steps per second of ``model.learn`` (wall clock, torch on 1 thread) f
    compares the same SB3 stack on both envs;
 
 and the ratios: each arm run against the Pendulum run with the same ``n_envs`` and against
-run 2. All run in this process, round robin ``--repeats`` times, and each reports its best
-(least disturbed) run, so the ratios share the machine's conditions (on a shared machine,
-other load only slows runs down).
+run 2. ``--against TREE`` adds a run of ``TREE/train/train.py`` (a checkout of the tree the
+issue measured, e.g. ``git worktree add /tmp/base18 8a2d49e``: single envs and seven Python
+wrappers in a ``DummyVecEnv``, its own yaml: 4 envs x 256 steps) in a fresh process with
+``PYTHONPATH=TREE``, in the same round robin, and a column of ratios against it. All run in
+this process, round robin ``--repeats`` times, and each reports its best (least disturbed) run,
+so the ratios share the machine's conditions (on a shared machine, other load only slows runs
+down).
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ import argparse
 import contextlib
 import io
 import json
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -91,6 +97,22 @@ def arm(timesteps: int, vec: str, override: dict | None, seed: int, tmp: Path,
     return int(config["num_timesteps"]) / float(config["train_seconds"])
 
 
+def old_tree(timesteps: int, tree: Path, seed: int, tmp: Path, tag: str) -> float:
+    """Steps/s of ``tree/train/train.py`` (the issue's "today's train.py") on the arm through
+    ``qp`` with its own yaml, in a fresh process importing ``tree``'s sp_gym."""
+    out = tmp / f"{tag}old"
+    argv = [sys.executable, str(tree / "train" / "train.py"), "--env", ARM, "--algo", "ppo",
+            "--filter", "qp", "--eps", "0.005", "--seed", str(seed), "--timesteps",
+            str(timesteps), "--out", str(out), "--eval-freq", "0", "--checkpoint-freq", "0",
+            "--threads", "1", "--no-progress-bar"]
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run(argv, env=env, capture_output=True, text=True, cwd=tmp)
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(argv)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    config = json.loads((out / "config.json").read_text())
+    return int(config["num_timesteps"]) / float(config["train_seconds"])
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -99,6 +121,8 @@ def main() -> int:
     p.add_argument("--n-envs", type=int, default=16, help="n_envs of runs 4 and 5")
     p.add_argument("--n-steps", type=int, default=128, help="n_steps of runs 4 and 5")
     p.add_argument("--repeats", type=int, default=2, help="round-robin runs of each (best)")
+    p.add_argument("--against", type=Path, default=None,
+                   help="a checkout of the issue's tree (8a2d49e) whose train/train.py to time")
     args = p.parse_args()
     import torch
 
@@ -121,19 +145,25 @@ def main() -> int:
                 ("SB3 PPO Pendulum-v1 VecNormalize", BASELINE,
                  lambda r: pendulum(t, BASELINE["n_envs"], args.seed, BASELINE["n_steps"],
                                     normalize=True))]
+        if args.against is not None:
+            tree = args.against.resolve()
+            runs.append((f"{tree.name}/train/train.py (the issue's)", BASELINE,
+                         lambda r: old_tree(t, tree, args.seed, Path(tmp), f"{r}_")))
         best = [0.0] * len(runs)
         for r in range(args.repeats):
             for k, (_, _, run) in enumerate(runs):
                 best[k] = max(best[k], run(r))
     pend = {runs[0][1]["n_envs"]: best[0], runs[3][1]["n_envs"]: best[3]}
     dummy = best[1]
+    old = best[6] if args.against is not None else None
     print(f"PPO batch 256, 10 epochs, [64, 64], torch 1 thread, {t} steps each, best of "
           f"{args.repeats}")
     print(f"{'run':40s} {'n_envs':>6s} {'n_steps':>7s} {'steps/s':>9s} {'vs Pendulum':>12s} "
-          f"{'vs dummy':>9s}")
+          f"{'vs dummy':>9s}" + ("" if old is None else f" {'vs issue':>9s}"))
     for (name, kw, _), sps in zip(runs, best, strict=True):
         ratios = "" if name.startswith("SB3") else (
-            f"{sps / pend[kw['n_envs']]:11.2f}x {sps / dummy:8.2f}x")
+            f"{sps / pend[kw['n_envs']]:11.2f}x {sps / dummy:8.2f}x"
+            + ("" if old is None else f" {sps / old:8.2f}x"))
         print(f"{name:40s} {kw['n_envs']:6d} {kw['n_steps']:7d} {sps:9.0f} {ratios}")
     # the arm's yaml normalises (VecNormalize); so does the Pendulum run in the last row
     print(f"train.py --vec native / Pendulum-v1 in VecNormalize, n_envs {BASELINE['n_envs']}: "
