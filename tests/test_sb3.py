@@ -144,12 +144,21 @@ def test_native_matches_dummy_under_vecnormalize(tmp_path):
 
 
 def test_evaluation_env_matches(tmp_path):
-    """``training=False``: one env, the evaluation seed offset, no monitor file."""
-    dummy = build("dummy", tmp_path, training=False)
-    native = build("native", tmp_path, training=False)
-    assert dummy.num_envs == native.num_envs == 1
-    assert_same_traces(rollout(dummy, HORIZON + 2, None), rollout(native, HORIZON + 2, None))
-    assert not list((tmp_path / "native" / "monitor").glob("*.csv"))
+    """``training=False``: one env, the evaluation seed offset and env kwargs, no monitor file;
+    a ``DummyVecEnv`` under either ``--vec`` (faster for one env), whose transitions are the
+    native stack's with the same seed."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    hp = train_hp()
+    for vec in ("dummy", "native"):
+        venv = build(vec, tmp_path, training=False)
+        assert type(venv) is DummyVecEnv and venv.num_envs == 1
+        native = make_sb3_vec_env(ARM, 1, eps=0.005, filter="qp",
+                                  intervention_penalty=hp["intervention_penalty"],
+                                  violation_penalty=hp["violation_penalty"],
+                                  seed=[3 + train_script.EVAL_SEED_OFFSET], **hp["env_kwargs"])
+        assert_same_traces(rollout(venv, HORIZON + 2, None), rollout(native, HORIZON + 2, None))
+        assert not list((tmp_path / vec / "monitor").glob("*.csv"))
 
 
 def test_workers_give_the_same_transitions(tmp_path):

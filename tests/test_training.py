@@ -46,6 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 common_script = importlib.import_module("sp_gym.training.common")
 evaluate_script = importlib.import_module("sp_gym.training.evaluate")
 train_script = importlib.import_module("sp_gym.training.train")
+callbacks_script = importlib.import_module("sp_gym.training.callbacks")
 SafetyStatsCallback = importlib.import_module("sp_gym.training.callbacks").SafetyStatsCallback
 
 TOY = "sp_gym/Toy-v0"
@@ -965,6 +966,86 @@ def test_periodic_evaluation_keeps_the_best_model(tmp_path: Path) -> None:
     rc, _ = train_inprocess([*(a if a != "100" else "1000" for a in argv), "--overwrite"])
     assert rc == 0 and not (out / "best_model.zip").exists() and not (out / "best.json").exists()
     assert evaluate_script.run_files(out, "best")[0] == out / "model.zip"
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_deterministic_predictor_is_predict_bit_for_bit(toy_runs: dict[str, Any],
+                                                         algo: str) -> None:
+    model = toy_runs[algo]["model"]
+    predictor = callbacks_script.DeterministicPredictor(model)
+    assert predictor._lean is (algo == "ppo")  # SAC's actor goes to its own predict
+    assert predictor.num_timesteps == model.num_timesteps  # stands in for the model
+    model.policy.set_training_mode(True)
+    predictor.eval_mode()
+    assert not model.policy.training
+    n_obs = model.observation_space.shape[0]
+    import torch
+
+    for obs in (fixed_obs(n_obs), fixed_obs(n_obs, 1), 30.0 * fixed_obs(n_obs)):
+        got, state = predictor.predict(obs, deterministic=True)
+        want, _ = model.predict(obs, deterministic=True)
+        assert state is None and got.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    if algo == "ppo":  # means beyond the action box: the clipping is compared too
+        bias = model.policy.action_net.bias
+        with torch.no_grad():
+            bias += 1.0
+        try:
+            obs = fixed_obs(n_obs)
+            got = predictor.predict(obs, deterministic=True)[0]
+            assert np.abs(got).max() == 1.0
+            np.testing.assert_array_equal(got, model.predict(obs, deterministic=True)[0])
+        finally:
+            with torch.no_grad():
+                bias -= 1.0
+    # one unbatched observation and stochastic actions: the model's own predict
+    one = fixed_obs(n_obs, 1)[0]
+    np.testing.assert_array_equal(predictor.predict(one, deterministic=True)[0],
+                                  model.predict(one, deterministic=True)[0])
+    torch.manual_seed(5)
+    a = predictor.predict(fixed_obs(n_obs), deterministic=False)[0]
+    torch.manual_seed(5)
+    np.testing.assert_array_equal(a, model.predict(fixed_obs(n_obs), deterministic=False)[0])
+
+
+def test_periodic_evaluation_predicts_through_the_lean_path(tmp_path: Path) -> None:
+    """The callback's evaluation calls :class:`DeterministicPredictor` and gets SB3's
+    ``evaluate_policy`` results of the model itself, episode by episode."""
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    calls: list[int] = []
+    lean_predict = callbacks_script.DeterministicPredictor.predict
+
+    def counted(self: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        return lean_predict(self, *args, **kwargs)
+
+    hp = write_hp(tmp_path / "hp.yaml", "ppo")
+    out = tmp_path / "run"
+    argv = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--timesteps",
+            "100", "--seed", "2", "--out", str(out), "--hyperparams", str(hp), "--eval-freq",
+            "100", "--eval-episodes", "2", "--checkpoint-freq", "0", *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        mp.setattr(callbacks_script.DeterministicPredictor, "predict", counted)
+        rc, _ = train_inprocess(argv)
+        assert rc == 0 and len(calls) == 2 * 20
+        # the same evaluation with SB3's own predict: the best model, the evaluation env
+        # rebuilt with the statistics it was evaluated with
+        args = SimpleNamespace(**{**read_config(out)["args"], "resume": False})
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        best, _, _ = evaluate_script.load_run(out, "best")
+        eval_env = VecNormalize.load(str(out / "best_vecnormalize.pkl"),
+                                     train_script.make_vec_env(
+                                         args, yaml.safe_load(hp.read_text())[TOY], out,
+                                         training=False))
+        eval_env.training, eval_env.norm_reward = False, False
+        rewards, lengths = evaluate_policy(best, eval_env, n_eval_episodes=2,
+                                           deterministic=True, return_episode_rewards=True)
+    evals = np.load(out / "evaluations.npz")
+    assert list(evals["ep_lengths"][0]) == lengths == [20, 20]
+    assert list(evals["results"][0]) == rewards
 
 
 def test_eval_arguments_are_validated(tmp_path: Path) -> None:

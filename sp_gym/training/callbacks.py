@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
@@ -95,8 +97,65 @@ class SaveBestStats(BaseCallback):
         return True
 
 
+class DeterministicPredictor:
+    """``model.predict(obs, deterministic=True)``, the same actions bit for bit, with less torch
+    per call: for evaluation loops that call it once per step (SB3's ``evaluate_policy``).
+
+    SB3's ``predict`` switches the policy to eval mode on every call (a walk over its modules),
+    checks the observation's shape and builds the action distribution only to take its mean.
+    For an ``ActorCriticPolicy`` with a diagonal Gaussian (PPO, A2C; Box observations and
+    actions, no squashing) this computes ``action_net(mlp_extractor.forward_actor(features))``
+    and clips it to the action space, which is what ``predict`` returns
+    (``benchmarks/eval_speed.py``: about 300 against 700 us a call on one observation here).
+    Everything else, and stochastic actions, goes to the model's own ``predict``.
+    Attributes other than ``predict`` are the model's, so the object stands in for the model
+    (``EvalCallback`` also saves it and reads its normalisation env through it).
+
+    Call :meth:`eval_mode` before a loop (the model's training switches the mode back).
+    """
+
+    def __init__(self, model: Any) -> None:
+        from gymnasium import spaces
+        from stable_baselines3.common.distributions import DiagGaussianDistribution
+        from stable_baselines3.common.policies import ActorCriticPolicy
+
+        self.model = model
+        policy = model.policy
+        self._lean = (isinstance(policy, ActorCriticPolicy)
+                      and type(policy.action_dist) is DiagGaussianDistribution
+                      and not policy.squash_output
+                      and isinstance(policy.observation_space, spaces.Box)
+                      and isinstance(policy.action_space, spaces.Box))
+        self._obs_shape = tuple(policy.observation_space.shape)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.model, name)
+
+    def eval_mode(self) -> None:
+        """The policy's eval mode (batch norm, dropout), once, as ``predict`` sets it."""
+        self.model.policy.set_training_mode(False)
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = False) -> tuple[np.ndarray, Any]:
+        if not (deterministic and self._lean and isinstance(observation, np.ndarray)
+                and observation.shape[1:] == self._obs_shape):
+            return self.model.predict(observation, state=state, episode_start=episode_start,
+                                      deterministic=deterministic)
+        import torch as th
+
+        policy = self.model.policy
+        with th.no_grad():
+            obs = th.as_tensor(observation, device=policy.device)
+            features = policy.extract_features(obs, policy.pi_features_extractor)
+            mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
+        actions = mean.cpu().numpy().reshape((-1, *policy.action_space.shape))
+        return np.clip(actions, policy.action_space.low, policy.action_space.high), state
+
+
 class ResumableEvalCallback(EvalCallback):
-    """SB3's ``EvalCallback`` whose ``evaluations.npz`` survives ``--resume`` and crashes.
+    """SB3's ``EvalCallback`` whose ``evaluations.npz`` survives ``--resume`` and crashes, and
+    whose deterministic evaluation predicts through :class:`DeterministicPredictor` (the same
+    actions as ``model.predict``, bit for bit, at less than half its cost per step).
 
     With ``resume=True`` the evaluations already in ``log_path/evaluations.npz`` are loaded and
     the new ones appended (SB3's own callback starts an empty history and overwrites the file),
@@ -118,8 +177,28 @@ class ResumableEvalCallback(EvalCallback):
                         self.evaluations_successes = [list(x) for x in old["successes"]]
             self.log_path = str(self._final_npz.with_name("evaluations.partial"))
 
+    def _init_callback(self) -> None:
+        # train.py evaluates on a DummyVecEnv of one env whatever the training env (the same
+        # transitions, faster for one env): SB3's warning that the types differ is expected
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Training and eval env are not of the "
+                                    "same type", category=UserWarning)
+            super()._init_callback()
+
     def _on_step(self) -> bool:
-        result = super()._on_step()
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            model = self.model
+            predictor = DeterministicPredictor(model)
+            predictor.eval_mode()
+            # the predictor stands in for the model during SB3's evaluation (evaluate_policy,
+            # model.save, get_vec_normalize_env, the logger), then the model is put back
+            self.model = predictor  # type: ignore[assignment]
+            try:
+                result = super()._on_step()
+            finally:
+                self.model = model
+        else:
+            result = super()._on_step()
         if self._final_npz is not None and self.log_path is not None:
             partial = Path(self.log_path + ".npz")
             if partial.exists():

@@ -162,10 +162,12 @@ EVAL_SEED_OFFSET = 500_000
 
 def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
                  training: bool = True) -> Any:
-    """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``), or with
-    ``training=False`` one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``);
-    a native vector env (:func:`sp_gym.sb3.make_sb3_vec_env`) or a ``DummyVecEnv`` of single
-    envs by ``args.vec`` (the same wrappers and seeds either way)."""
+    """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``): a native vector
+    env (:func:`sp_gym.sb3.make_sb3_vec_env`) or a ``DummyVecEnv`` of single envs by
+    ``args.vec`` (the same wrappers, seeds and transitions either way). With ``training=False``
+    the one evaluation env (no log file, seeds offset by ``EVAL_SEED_OFFSET``), always a
+    ``DummyVecEnv``: for one env the single-env stack steps in about half the native vector
+    env's time (``benchmarks/eval_speed.py``), with the same numbers."""
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
@@ -173,18 +175,17 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
     penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if filtered else 0.0,
                "violation": float(hp.get("violation_penalty", 0.0))}
     n_envs = int(hp.get("n_envs", 1)) if training else 1
-    if resolve_vec(args) == "native":
+    if training and resolve_vec(args) == "native":
         from sp_gym.sb3 import make_sb3_vec_env
 
-        kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
+        kwargs = {**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}
         (out / "monitor").mkdir(parents=True, exist_ok=True)
         return make_sb3_vec_env(
             args.env, n_envs, eps=None if args.eps_dist else args.eps, filter=args.filter,
             rescale=True, intervention_penalty=penalty["intervention"],
             violation_penalty=penalty["violation"],
-            seed=[args.seed + 1000 * r + (0 if training else EVAL_SEED_OFFSET)
-                  for r in range(n_envs)],
-            monitor_file=str(out / "monitor" / "native") if training else None,
+            seed=[args.seed + 1000 * r for r in range(n_envs)],
+            monitor_file=str(out / "monitor" / "native"),
             override_existing=not args.resume, **kwargs)
 
     def factory(rank: int) -> Any:
