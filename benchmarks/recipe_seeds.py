@@ -13,6 +13,12 @@ wall-clock training time (``train_seconds`` in ``config.json``) and the steps to
 (``best.json``) and the wall-clock seconds to it (``time/time_elapsed`` of the first
 ``progress.csv`` row at or past those steps); ``safe_swing_up`` is
 ``success_rate >= --min-success`` with 0 violations.
+
+``--checkpoints`` also judges the run's checkpoints (``checkpoints/model_N_steps.zip`` with
+their statistics, every 50k steps by default) in order, the same way, and reports the first
+that is a safe swing-up (``first_safe_checkpoint``, steps) and the wall clock to it
+(``seconds_to_first_safe``): when training had first produced a policy that passes, whether or
+not the periodic evaluation kept it as the best.
 """
 
 from __future__ import annotations
@@ -28,17 +34,25 @@ from typing import Any
 
 from sp_gym.evaluation import make_vector_env, rollout_episodes, wilson_interval
 from sp_gym.training.common import atomic_write, env_kwargs, set_torch_threads
-from sp_gym.training.evaluate import load_run
+from sp_gym.training.evaluate import load_model, load_run
 
 COLUMNS = ("run", "seed", "episodes", "success_rate", "violations", "violation_rate", "ci_low",
            "ci_high", "mean_return", "std_return", "min_return", "max_return",
            "worst_min_margin", "intervention_rate", "train_seconds", "num_timesteps",
            "best_timesteps", "seconds_to_best", "safe_swing_up")
+#: with ``--checkpoints``
+CHECKPOINT_COLUMNS = ("first_safe_checkpoint", "seconds_to_first_safe")
 
 
-def episode_stats(run: Path, eps: float, episodes: int, seed: int, which: str) -> dict[str, Any]:
-    """Per-episode returns, violations, margins and successes of ``run``'s policy at ``eps``."""
+def episode_stats(run: Path, eps: float, episodes: int, seed: int, which: str,
+                  checkpoint: Path | None = None) -> dict[str, Any]:
+    """Per-episode returns, violations, margins and successes of ``run``'s policy at ``eps``
+    (``checkpoint``: that saved model of the run instead of ``which``)."""
     model, config, transform = load_run(run, which)
+    if checkpoint is not None:
+        stats = checkpoint.with_name(checkpoint.name.replace("model_", "model_vecnormalize_")
+                                     ).with_suffix(".pkl")
+        model, transform = load_model(config, checkpoint, stats)
     args = config["args"]
     venv = make_vector_env(args["env"], [eps] * episodes, args["filter"], True,
                            **env_kwargs(config["hyperparams"]))
@@ -63,6 +77,26 @@ def seconds_to(run: Path, timesteps: int | None) -> float | None:
             if steps and elapsed and int(float(steps)) >= timesteps:
                 return float(elapsed)
     return None
+
+
+def checkpoints(run: Path) -> list[tuple[int, Path]]:
+    """``(steps, path)`` of the run's checkpoints, in step order."""
+    found = []
+    for path in (run / "checkpoints").glob("model_*_steps.zip"):
+        middle = path.name[len("model_"):-len("_steps.zip")]
+        if middle.isdigit():
+            found.append((int(middle), path))
+    return sorted(found)
+
+
+def first_safe(run: Path, eps: float, episodes: int, seed: int,
+               min_success: float) -> dict[str, Any]:
+    """The first checkpoint of ``run`` that is a safe swing-up, and the wall clock to it."""
+    for steps, path in checkpoints(run):
+        st = episode_stats(run, eps, episodes, seed, "final", checkpoint=path)
+        if st["success"].mean() >= min_success and not st["violation"].any():
+            return {"first_safe_checkpoint": steps, "seconds_to_first_safe": seconds_to(run, steps)}
+    return {"first_safe_checkpoint": None, "seconds_to_first_safe": None}
 
 
 def summary(run: Path, eps: float, episodes: int, seed: int, which: str,
@@ -101,13 +135,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=10_000, help="as sp-gym evaluate's --seed")
     p.add_argument("--which", choices=("best", "final"), default="best")
     p.add_argument("--min-success", type=float, default=0.9)
+    p.add_argument("--checkpoints", action="store_true",
+                   help="also judge the checkpoints: the first safe one and the time to it")
     p.add_argument("--out", default=None, help="csv file (default: print only)")
     args = p.parse_args(argv)
     set_torch_threads(1)
     rows = [summary(Path(r), args.eps, args.episodes, args.seed, args.which, args.min_success)
             for r in args.runs]
+    if args.checkpoints:
+        for row in rows:
+            row.update(first_safe(Path(row["run"]), args.eps, args.episodes, args.seed,
+                                  args.min_success))
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS)
+    w = csv.DictWriter(buf, fieldnames=COLUMNS + (CHECKPOINT_COLUMNS if args.checkpoints else ()))
     w.writeheader()
     w.writerows(rows)
     if args.out:

@@ -83,6 +83,15 @@ def load_run(run: Path, which: str = "final"):
             f"{stats} is missing: run {run} was trained with normalize: true (config.json) and "
             f"{model_path.name} needs its observation statistics; restore the file"
             + (f" or evaluate the final model ({other})" if other else ""))
+    model, transform = load_model(config, model_path, stats)
+    return model, config, transform
+
+
+def load_model(config: dict[str, Any], model_path: Path, stats: Path) -> tuple[Any, Any]:
+    """``(model, obs_transform)`` of one saved model of a run (``config``: its config.json),
+    e.g. a checkpoint ``checkpoints/model_N_steps.zip`` with
+    ``checkpoints/model_vecnormalize_N_steps.pkl``; ``stats`` is read only where the run
+    normalised observations."""
     import stable_baselines3 as sb3
 
     algo = config["args"]["algo"]
@@ -100,7 +109,7 @@ def load_run(run: Path, which: str = "final"):
         vn = lean_vec_normalize(VecNormalize.load(str(stats), dummy))
         vn.training = False
         transform = vn.normalize_obs
-    return model, config, transform
+    return model, transform
 
 
 def table(rows: list[dict]) -> str:
