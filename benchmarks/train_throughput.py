@@ -26,7 +26,10 @@ and the ratios: each arm run against the Pendulum run with the same ``n_envs`` a
 run 2. ``--against TREE`` adds a run of ``TREE/train/train.py`` (a checkout of the tree the
 issue measured, e.g. ``git worktree add /tmp/base18 8a2d49e``: single envs and seven Python
 wrappers in a ``DummyVecEnv``, its own yaml: 4 envs x 256 steps) in a fresh process with
-``PYTHONPATH=TREE``, in the same round robin, and a column of ratios against it. All run in
+``PYTHONPATH=TREE``, in the same round robin, and a column of ratios against it (that tree
+trains on its own yaml's starts, the arm rows here on the shipped yaml's, and the arm rows share
+this process: for a like-for-like comparison, ``bash benchmarks/train_fresh.sh TREE`` runs
+each configuration in a fresh process). All run in
 this process, round robin ``--repeats`` times, and each reports its best (least disturbed) run,
 so the ratios share the machine's conditions (on a shared machine, other load only slows runs
 down).
