@@ -975,6 +975,9 @@ def test_deterministic_predictor_is_predict_bit_for_bit(toy_runs: dict[str, Any]
     predictor = callbacks_script.DeterministicPredictor(model)
     assert predictor._lean is (algo == "ppo")  # SAC's actor goes to its own predict
     assert predictor.num_timesteps == model.num_timesteps  # stands in for the model
+    import copy
+
+    assert copy.copy(predictor).model is model  # (no recursion through __getattr__)
     model.policy.set_training_mode(True)
     predictor.eval_mode()
     assert not model.policy.training

@@ -129,6 +129,8 @@ class DeterministicPredictor:
         self._obs_shape = tuple(policy.observation_space.shape)
 
     def __getattr__(self, name: str) -> Any:
+        if name == "model":  # not set yet (e.g. in copy.copy): no recursion through self.model
+            raise AttributeError(name)
         return getattr(self.model, name)
 
     def eval_mode(self) -> None:

@@ -203,7 +203,7 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
         return _make
 
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    return DummyVecEnv([factory(r) for r in range(int(hp.get("n_envs", 1)) if training else 1)])
+    return DummyVecEnv([factory(r) for r in range(n_envs)])
 
 
 def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
