@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from sp_gym.evaluation import make_vector_env, rollout_episodes, wilson_interval
-from sp_gym.training.common import atomic_write, env_kwargs, set_torch_threads
+from sp_gym.training.common import atomic_write, env_kwargs, read_config, set_torch_threads
 from sp_gym.training.evaluate import load_model, load_run
 
 COLUMNS = ("run", "seed", "episodes", "success_rate", "violations", "violation_rate", "ci_low",
@@ -48,8 +48,10 @@ def episode_stats(run: Path, eps: float, episodes: int, seed: int, which: str,
                   checkpoint: Path | None = None) -> dict[str, Any]:
     """Per-episode returns, violations, margins and successes of ``run``'s policy at ``eps``
     (``checkpoint``: that saved model of the run instead of ``which``)."""
-    model, config, transform = load_run(run, which)
-    if checkpoint is not None:
+    if checkpoint is None:
+        model, config, transform = load_run(run, which)
+    else:
+        config = read_config(run / "config.json")
         stats = checkpoint.with_name(checkpoint.name.replace("model_", "model_vecnormalize_")
                                      ).with_suffix(".pkl")
         model, transform = load_model(config, checkpoint, stats)
@@ -79,6 +81,11 @@ def seconds_to(run: Path, timesteps: int | None) -> float | None:
     return None
 
 
+def safe_swing_up(st: dict[str, Any], min_success: float) -> bool:
+    """The judgement: a success rate of at least ``min_success`` and no violation."""
+    return bool(st["success"].mean() >= min_success and not st["violation"].any())
+
+
 def checkpoints(run: Path) -> list[tuple[int, Path]]:
     """``(steps, path)`` of the run's checkpoints, in step order."""
     found = []
@@ -94,7 +101,7 @@ def first_safe(run: Path, eps: float, episodes: int, seed: int,
     """The first checkpoint of ``run`` that is a safe swing-up, and the wall clock to it."""
     for steps, path in checkpoints(run):
         st = episode_stats(run, eps, episodes, seed, "final", checkpoint=path)
-        if st["success"].mean() >= min_success and not st["violation"].any():
+        if safe_swing_up(st, min_success):
             return {"first_safe_checkpoint": steps, "seconds_to_first_safe": seconds_to(run, steps)}
     return {"first_safe_checkpoint": None, "seconds_to_first_safe": None}
 
@@ -122,7 +129,7 @@ def summary(run: Path, eps: float, episodes: int, seed: int, which: str,
         "train_seconds": config.get("train_seconds"),
         "num_timesteps": config.get("num_timesteps"),
         "best_timesteps": best_steps, "seconds_to_best": seconds_to(run, best_steps),
-        "safe_swing_up": success_rate >= min_success and v == 0,
+        "safe_swing_up": safe_swing_up(st, min_success),
     }
 
 
