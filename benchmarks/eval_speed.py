@@ -6,7 +6,8 @@ The evaluation ``train.py`` runs every ``eval_freq`` steps: SB3's ``evaluate_pol
 deterministic policy on one env of the arm (eps 0.005, ``qp``, the yaml's evaluation
 ``env_kwargs`` and penalties) in ``VecNormalize``, episode after episode. Timed, round robin
 ``--repeats`` times (best of each, so the ratios share the machine's conditions), on a PPO
-policy of the arm's yaml (fresh weights; the cost per step does not depend on them):
+policy as ``train.py`` builds it from the arm's yaml (fresh weights; the cost per step does not
+depend on them):
 
 1. the model's ``predict`` on ``--vec native``'s former evaluation env (the native vector env
    of one env in :class:`sp_gym.sb3.SB3VecEnv`): the path before this change;
@@ -33,6 +34,14 @@ import numpy as np
 ARM = "sp_gym/ArmMotor-v0"
 
 
+def train_args(out: Path) -> Any:
+    """``sp-gym train``'s arguments for the arm through ``qp`` at eps 0.005, seed 0."""
+    from sp_gym.training import train as train_script
+
+    return train_script.build_parser().parse_args(
+        ["--env", ARM, "--filter", "qp", "--eps", "0.005", "--seed", "0", "--out", str(out)])
+
+
 def eval_env(vec: str, hp: dict[str, Any], out: Path) -> Any:
     """train.py's evaluation env in VecNormalize (``vec="native"``: the former native one)."""
     from stable_baselines3.common.vec_env import VecNormalize
@@ -41,15 +50,13 @@ def eval_env(vec: str, hp: dict[str, Any], out: Path) -> Any:
     from sp_gym.training import train as train_script
     from sp_gym.training.common import env_kwargs
 
-    args = train_script.build_parser().parse_args(
-        ["--env", ARM, "--filter", "qp", "--eps", "0.005", "--seed", "0", "--out", str(out)])
     if vec == "native":
         venv = make_sb3_vec_env(ARM, 1, eps=0.005, filter="qp",
                                 intervention_penalty=float(hp["intervention_penalty"]),
                                 violation_penalty=float(hp["violation_penalty"]),
                                 seed=[train_script.EVAL_SEED_OFFSET], **env_kwargs(hp))
     else:
-        venv = train_script.make_vec_env(args, hp, out, training=False)
+        venv = train_script.make_vec_env(train_args(out), hp, out, training=False)
     return lean_vec_normalize(VecNormalize(venv, training=False, norm_reward=False))
 
 
@@ -59,10 +66,10 @@ def main() -> int:
     p.add_argument("--episodes", type=int, default=2, help="episodes per evaluation")
     p.add_argument("--repeats", type=int, default=3, help="round-robin runs of each (best)")
     args = p.parse_args()
-    import stable_baselines3 as sb3
     import torch
     from stable_baselines3.common.evaluation import evaluate_policy
 
+    from sp_gym.training import train as train_script
     from sp_gym.training.callbacks import DeterministicPredictor
     from sp_gym.training.common import load_hyperparams
 
@@ -70,8 +77,7 @@ def main() -> int:
     hp = load_hyperparams("ppo", ARM)
     with TemporaryDirectory() as tmp:
         envs = {vec: eval_env(vec, hp, Path(tmp) / vec) for vec in ("native", "dummy")}
-        kwargs = eval(hp["policy_kwargs"], {"dict": dict})  # noqa: S307 (the shipped yaml)
-        model = sb3.PPO("MlpPolicy", envs["dummy"], seed=0, policy_kwargs=kwargs)
+        model = train_script.build_model(train_args(Path(tmp)), hp, envs["dummy"], Path(tmp))
         predictor = DeterministicPredictor(model)
         predictor.eval_mode()
         runs = [("model.predict, native env of 1 (before)", model, "native"),

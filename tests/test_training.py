@@ -47,7 +47,7 @@ common_script = importlib.import_module("sp_gym.training.common")
 evaluate_script = importlib.import_module("sp_gym.training.evaluate")
 train_script = importlib.import_module("sp_gym.training.train")
 callbacks_script = importlib.import_module("sp_gym.training.callbacks")
-SafetyStatsCallback = importlib.import_module("sp_gym.training.callbacks").SafetyStatsCallback
+SafetyStatsCallback = callbacks_script.SafetyStatsCallback
 
 TOY = "sp_gym/Toy-v0"
 ARM = "sp_gym/ArmMotor-v0"
