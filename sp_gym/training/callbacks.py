@@ -106,7 +106,7 @@ class DeterministicPredictor:
     For an ``ActorCriticPolicy`` with a diagonal Gaussian (PPO, A2C; Box observations and
     actions, no squashing) this computes ``action_net(mlp_extractor.forward_actor(features))``
     and clips it to the action space, which is what ``predict`` returns
-    (``benchmarks/eval_speed.py``: about 300 against 700 us a call on one observation here).
+    (``benchmarks/eval_speed.py``: 260-360 against 770-860 us a call on one observation here).
     Everything else, and stochastic actions, goes to the model's own ``predict``.
     Attributes other than ``predict`` are the model's, so the object stands in for the model
     (``EvalCallback`` also saves it and reads its normalisation env through it).
