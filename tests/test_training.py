@@ -21,6 +21,7 @@ is tested (``train/train.py``, ``train/evaluate.py`` in the checkout, ``sp-gym t
 
 from __future__ import annotations
 
+import csv
 import importlib
 import json
 import math
@@ -1027,7 +1028,8 @@ def test_periodic_evaluation_predicts_through_the_lean_path(tmp_path: Path) -> N
     out = tmp_path / "run"
     argv = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--timesteps",
             "100", "--seed", "2", "--out", str(out), "--hyperparams", str(hp), "--eval-freq",
-            "100", "--eval-episodes", "2", "--checkpoint-freq", "0", *FAST]
+            "100", "--eval-episodes", "2", "--checkpoint-freq", "0", "--eval-worker", "off",
+            *FAST]
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
         mp.setattr(callbacks_script.DeterministicPredictor, "predict", counted)
@@ -1049,6 +1051,147 @@ def test_periodic_evaluation_predicts_through_the_lean_path(tmp_path: Path) -> N
     evals = np.load(out / "evaluations.npz")
     assert list(evals["ep_lengths"][0]) == lengths == [20, 20]
     assert list(evals["results"][0]) == rewards
+
+
+def _eval_run(tmp_path: Path, name: str, worker: str, seed: int = 4) -> Path:
+    """A toy run with four evaluations of two 20-step episodes, ``--eval-worker worker``."""
+    hp = tmp_path / "hp.yaml"
+    if not hp.exists():
+        write_hp(hp, "ppo")
+    out = tmp_path / name
+    argv = ["--env", TOY, "--algo", "ppo", "--filter", "qp", "--eps", "0.05", "--timesteps",
+            "400", "--seed", str(seed), "--out", str(out), "--hyperparams", str(hp),
+            "--eval-freq", "100", "--eval-episodes", "2", "--checkpoint-freq", "0",
+            "--eval-worker", worker, *FAST]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+        assert train_inprocess(argv)[0] == 0
+    return out
+
+
+def _assert_same_evaluations(a: Path, b: Path) -> None:
+    """The two runs' evaluation outputs are the same, bit for bit (the model zips hold save
+    times, so their parameters are compared)."""
+    import pickle
+
+    ea, eb = np.load(a / "evaluations.npz"), np.load(b / "evaluations.npz")
+    assert ea.files == eb.files
+    for key in ea.files:
+        np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
+    assert json.loads((a / "best.json").read_text()) == json.loads((b / "best.json").read_text())
+    for name in ("best_model.zip", "model.zip"):
+        np.testing.assert_equal(_params(a / name), _params(b / name), err_msg=name)
+    sa = pickle.loads((a / "best_vecnormalize.pkl").read_bytes()).__dict__
+    sb = pickle.loads((b / "best_vecnormalize.pkl").read_bytes()).__dict__
+    assert sa.keys() == sb.keys()
+    for key in ("obs_rms", "ret_rms"):
+        for attr in ("mean", "var", "count"):
+            np.testing.assert_array_equal(getattr(sa[key], attr), getattr(sb[key], attr))
+    np.testing.assert_array_equal(sa["old_obs"], sb["old_obs"])  # the last evaluation step's
+    # the logger's eval rows: the same values under the same steps
+    def rows(run: Path) -> list[tuple[str, str]]:
+        with (run / "progress.csv").open() as fh:
+            return [(r["time/total_timesteps"], r["eval/mean_reward"])
+                    for r in csv.DictReader(fh) if r.get("eval/mean_reward")]
+    assert rows(a) == rows(b) and len(rows(a)) == len(ea["timesteps"])
+
+
+def test_evaluation_worker_gives_the_in_process_results(tmp_path: Path) -> None:
+    """With ``--eval-worker on`` the evaluations run in the forked worker (none in this
+    process) and give the in-process run's files, bit for bit; the worker is gone after."""
+    import multiprocessing
+
+    calls: list[int] = []
+    lean_predict = callbacks_script.DeterministicPredictor.predict
+
+    def counted(self: Any, *args: Any, **kwargs: Any) -> Any:
+        calls.append(os.getpid())
+        return lean_predict(self, *args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(callbacks_script.DeterministicPredictor, "predict", counted)
+        on = _eval_run(tmp_path, "on", "on")
+        assert calls == []  # the parent never evaluated (the child's calls stay in the child)
+        off = _eval_run(tmp_path, "off", "off")
+        assert len(calls) == 4 * 2 * 20 and set(calls) == {os.getpid()}
+    assert list(np.load(on / "evaluations.npz")["timesteps"]) == [100, 200, 300, 400]
+    _assert_same_evaluations(on, off)
+    assert read_config(on)["eval_worker"] is True and read_config(off)["eval_worker"] is False
+    assert multiprocessing.active_children() == []
+
+
+@pytest.mark.parametrize(("how", "at"), [("raise", 1), ("exit", 1), ("exit", 3)])
+def test_evaluation_worker_failure_falls_back_in_process(tmp_path: Path, how: str,
+                                                         at: int) -> None:
+    """A worker that raises or dies at its ``at``-th evaluation: a RuntimeWarning, training
+    finishes, and every evaluation is recorded (run in this process from the failure on; a
+    failure at the first gives exactly the in-process run)."""
+    evaluate = callbacks_script.ResumableEvalCallback._evaluate_snapshot
+    count = [0]
+
+    def failing(self: Any, *args: Any) -> Any:  # runs in the worker only
+        count[0] += 1
+        if count[0] == at:
+            if how == "exit":
+                os._exit(3)
+            raise RuntimeError("injected evaluation failure")
+        return evaluate(self, *args)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(callbacks_script.ResumableEvalCallback, "_evaluate_snapshot", failing)
+        with pytest.warns(RuntimeWarning, match="evaluation worker failed") as record:
+            broken = _eval_run(tmp_path, "broken", "on")
+    message = next(str(w.message) for w in record if w.category is RuntimeWarning
+                   and "evaluation worker failed" in str(w.message))
+    assert ("injected evaluation failure" in message) if how == "raise" else (
+        "exit code 3" in message)
+    off = _eval_run(tmp_path, "off", "off")
+    evals, ref = np.load(broken / "evaluations.npz"), np.load(off / "evaluations.npz")
+    np.testing.assert_array_equal(evals["timesteps"], [100, 200, 300, 400])
+    # the evaluations before the failure are the worker's, i.e. the in-process ones
+    np.testing.assert_array_equal(evals["results"][:at - 1], ref["results"][:at - 1])
+    if at == 1:
+        _assert_same_evaluations(broken, off)
+    else:  # the rest ran on this process's evaluation env, from its first reset
+        assert np.isfinite(evals["results"]).all() and (evals["ep_lengths"] == 20).all()
+    np.testing.assert_equal(_params(broken / "model.zip"), _params(off / "model.zip"))
+
+
+def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+    import types
+
+    import torch
+
+    available = callbacks_script.eval_worker_available
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    monkeypatch.delitem(sys.modules, "ray", raising=False)
+    assert available() == (True, "forked evaluation worker")
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0})
+    assert available() == (False, "only 1 CPU available")
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
+    assert available() == (False, "torch uses 2 threads")
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: True))
+    assert available() == (False, "running inside Ray")
+    # --eval-worker: off and no evaluation never fork; on forks even where auto would not
+    def resolve(mode: str, eval_freq: int = 100) -> tuple[bool, str]:
+        return train_script.resolve_eval_worker(
+            SimpleNamespace(eval_worker=mode, eval_freq=eval_freq))
+    assert resolve("auto") == (False, "running inside Ray")
+    assert resolve("on") == (True, "--eval-worker on")
+    assert resolve("off") == (False, "--eval-worker off")
+    assert resolve("on", eval_freq=0) == (False, "no periodic evaluation")
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
+    assert available() == (False, "this platform cannot fork")
+    with pytest.raises(InvalidParameterError, match="--eval-worker off"):
+        resolve("on")
+    with pytest.raises(SystemExit):  # argparse: an unknown mode
+        train_script.build_parser().parse_args(["--out", str(tmp_path), "--eval-worker", "yes"])
 
 
 def test_eval_arguments_are_validated(tmp_path: Path) -> None:

@@ -109,6 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "the best one is kept as best_model.zip (default: the yaml's "
                         f"eval_freq, else {DEFAULT_EVAL_FREQ})")
     p.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    p.add_argument("--eval-worker", default="auto", choices=EVAL_WORKER_MODES,
+                   help="run the periodic evaluations in a forked worker process while training "
+                        "goes on (the same results; on: always, off: in this process, auto "
+                        "(default): where the machine has a second CPU, torch one thread and "
+                        "the process is not a Ray worker)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the newest checkpoint in --out (same --env, --algo, "
                         "--filter, --eps, --eps-dist, --seed and hyperparameters as config.json)")
@@ -121,6 +126,28 @@ def build_parser() -> argparse.ArgumentParser:
                         "SB3's DummyVecEnv")
     p.add_argument("--no-progress-bar", action="store_true")
     return p
+
+
+#: ``--eval-worker`` choices (:class:`sp_gym.training.callbacks.ResumableEvalCallback`).
+EVAL_WORKER_MODES = ("auto", "on", "off")
+
+
+def resolve_eval_worker(args: argparse.Namespace) -> tuple[bool, str]:
+    """Whether the periodic evaluations run in a worker process, and why (``--eval-worker``;
+    after :func:`set_torch_threads`, which ``auto`` reads)."""
+    from sp_gym.training.callbacks import eval_worker_available
+
+    if args.eval_freq == 0:
+        return False, "no periodic evaluation"
+    if args.eval_worker == "off":
+        return False, "--eval-worker off"
+    ok, why = eval_worker_available()
+    if args.eval_worker == "on" and not ok and why == "this platform cannot fork":
+        raise InvalidParameterError(
+            "--eval-worker on needs os.fork, which this platform lacks; use --eval-worker off")
+    if args.eval_worker == "on":
+        return True, "--eval-worker on"
+    return ok, why
 
 
 #: ``--eval-freq`` where neither the command line nor the yaml's ``eval_freq`` gives one.
@@ -241,10 +268,12 @@ def parse_schedule(key: str, spec: str) -> Any:
     return schedule
 
 
-def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv: Any) -> Any:
+def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv: Any,
+                  worker: bool = False) -> Any:
     """SB3's ``EvalCallback`` keeping the best deterministic policy (by the shaped training
     reward, penalties included) as ``best_model.zip`` + ``best_vecnormalize.pkl``; ``best.json``
-    records when, and lets ``--resume`` continue the comparison."""
+    records when, and lets ``--resume`` continue the comparison. ``worker``: evaluate in a
+    forked worker process while training goes on (the same results)."""
     from stable_baselines3.common.vec_env import VecNormalize
 
     from sp_gym.sb3 import lean_vec_normalize
@@ -260,7 +289,8 @@ def eval_callback(args: argparse.Namespace, hp: dict[str, Any], out: Path, venv:
                                n_eval_episodes=args.eval_episodes,
                                eval_freq=max(args.eval_freq // n_envs, 1),
                                best_model_save_path=str(out),
-                               log_path=str(out), deterministic=True, verbose=0, resume=args.resume)
+                               log_path=str(out), deterministic=True, verbose=0,
+                               resume=args.resume, worker=worker)
     best = out / "best.json"
     if args.resume and best.exists():
         cb.best_mean_reward = float(json.loads(best.read_text())["mean_reward"])
@@ -480,8 +510,10 @@ def run(argv: Sequence[str] | None = None) -> int:
     ckpt = prepare_run_dir(args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     # "vec": the vector env the run used (args.vec is None when --vec was not given)
+    eval_worker, eval_worker_why = resolve_eval_worker(args)
     config: dict[str, Any] = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
-              "argv": list(argv) if argv is not None else sys.argv[1:]}
+              "argv": list(argv) if argv is not None else sys.argv[1:],
+              "eval_worker": eval_worker, "eval_worker_reason": eval_worker_why}
     venv = make_vec_env(args, hp, out)
     if hp.get("normalize"):
         stats = None if ckpt is None else ckpt.with_name(
@@ -513,14 +545,19 @@ def run(argv: Sequence[str] | None = None) -> int:
                                name_prefix="model", save_replay_buffer=args.algo != "ppo",
                                save_vecnormalize=bool(hp.get("normalize"))))
     callbacks.append(SafetyStatsCallback(print_freq=max(20_000 // n_envs, 1)))
-    if args.eval_freq > 0:
-        callbacks.append(eval_callback(args, hp, out, venv))
+    evaluator = eval_callback(args, hp, out, venv, eval_worker) if args.eval_freq > 0 else None
+    if evaluator is not None:
+        callbacks.append(evaluator)
     callback_list = CallbackList(callbacks)
     remaining = args.timesteps - model.num_timesteps
     t0 = time.time()
-    if remaining > 0:
-        model.learn(remaining, callback=callback_list, reset_num_timesteps=ckpt is None,
-                    progress_bar=not args.no_progress_bar)
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=callback_list, reset_num_timesteps=ckpt is None,
+                        progress_bar=not args.no_progress_bar)
+    finally:
+        if evaluator is not None:
+            evaluator.close()  # stops the evaluation worker if learn stopped on an exception
     model.save(str(out / "model.zip"))
     if hp.get("normalize"):
         venv.save(str(out / "vecnormalize.pkl"))
