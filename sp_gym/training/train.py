@@ -20,13 +20,20 @@ included); the best one is kept as ``best_model.zip`` + ``best_vecnormalize.pkl`
 says when; every evaluation is kept in ``evaluations.npz``, which ``--resume`` extends), which
 ``evaluate.py`` loads by default. PPO's deterministic policy can get worse late
 in training (on the arm it drifts back to leaning on the filter), so the best is what to evaluate.
+With ``--eval-worker auto`` (the default) the evaluations run in a worker process forked at the
+start of training, on the machine's second CPU, while training goes on: the same files, bit for
+bit, as ``--eval-worker off`` (in this process), recorded under each evaluation's own step when
+its result arrives (:class:`~sp_gym.training.callbacks.ResumableEvalCallback`). ``auto`` evaluates
+in this process where there is one CPU, torch runs more than one thread or the process is a
+Ray worker (a study's trial); ``config.json`` records which (``eval_worker``) and why.
 
 The training envs run on one native vector env (``--vec native``, the default: one compiled
 call steps every env, :mod:`sp_gym.sb3`; one ``monitor/native.monitor.csv`` for all envs) or
 as single envs in SB3's ``DummyVecEnv`` (``--vec dummy``: one ``monitor/<rank>.monitor.csv``
 per env). Both build the same wrappers and, with the same seeds, give the same transitions;
 ``--eps-dist`` (a per-episode ``eps``) needs ``--vec dummy`` and is what it defaults to there.
-The evaluation env follows ``--vec`` too.
+The evaluation env is one single env in a ``DummyVecEnv`` under either ``--vec`` (for one env
+the faster stack, with the same transitions).
 
 rl-zoo3 users get the same wrapper stack (filter, monitor, rescaling, penalty; SB3's Monitor
 outermost) and algorithm keywords from the files in :mod:`sp_gym.training.zoo`
