@@ -24,11 +24,7 @@ sp_gym/ArmMotor-v0:
   # Reward shaping for the learner only (SafetyPenalty; evaluation reports the task reward):
   # without it PPO learns to lean on the filter at the joint limit, where the full model's
   # lagging currents make the filter oscillate across the boundary at eps = 0.005.
-  # per step on which the filter corrected the action. 2.0: with 1.0, seed 4 on an AMD EPYC
-  # host (whose torch and libm kernels give other bits than the host the recipe was first
-  # chosen on) kept leaning on the filter (best evaluated policy: intervention rate 0.78,
-  # violations in 4 of 50 episodes); lr lin_3e-4, n_steps 256 and 600k steps did not help it
-  intervention_penalty: 2.0
+  intervention_penalty: 1.0  # per step on which the filter corrected the action
   violation_penalty: 100.0   # per step with info["cost"] > 0
   # the periodic evaluation every 25k steps (not sp-gym train's 100k): PPO's deterministic
   # policy here improves and collapses again within 50k steps (e.g. -221 then -2058 shaped

@@ -27,7 +27,7 @@ sp_gym/ArmMotor-v0:
         min_action: -1.0
         max_action: 1.0
     - sp_gym.wrappers.SafetyPenalty:
-        intervention: 2.0
+        intervention: 1.0
         violation: 100.0
     - sp_gym.training.zoo.outer_monitor
   callback:
