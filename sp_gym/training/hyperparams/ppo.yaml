@@ -3,6 +3,11 @@ sp_gym/ArmMotor-v0:
   # The recipe was chosen on 50 evaluation episodes per seed at eps = 0.005 from hanging with
   # 0.1 rad start noise (docs/training/seeds.csv; every candidate tried is listed in
   # benchmarks/results.md, 2026-12-17). 400k steps (sp-gym train's default --timesteps).
+  # Runs are the same bit for bit on one machine, not across CPUs (torch's and numpy's kernels
+  # differ in the last bits): on an AMD EPYC host seed 4's kept policy violates in 4/50
+  # episodes (docs/training/seeds_amd_epyc.csv). There, intervention_penalty 2.0 fixed seed 4
+  # and lost seed 3; adding ent_coef 0.005, seed 4 violated in 2/50; adding violation_penalty
+  # 300 too, seeds 1 and 4 did not learn (benchmarks/results.md, 2026-12-18, night)
   # 16 envs in one native vector env (--vec native): ~1900 steps/s alone on one core, where the
   # earlier 4 envs needed 1M steps (~20 min) for 3 of 4 seeds
   n_envs: 16
