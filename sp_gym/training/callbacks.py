@@ -187,11 +187,15 @@ def eval_worker_available() -> tuple[bool, str]:
     its evaluations are the in-process ones bit for bit), which needs ``fork``, a second CPU to
     run on, torch on one thread (forking after OpenMP started its threads can hang the child)
     and no Ray in the process (a Ray worker's threads do not survive a fork; a study already
-    gives every CPU a trial)."""
+    gives every CPU a trial), on Linux (macOS's system libraries are not fork-safe)."""
     import multiprocessing as mp
 
     if "fork" not in mp.get_all_start_methods():
         return False, "this platform cannot fork"
+    if not sys.platform.startswith("linux"):
+        # macOS lists fork, but its system libraries are not fork-safe (Python's default
+        # there is spawn, which would have to rebuild the env and the model)
+        return False, f"fork is not safe on {sys.platform}"
     try:
         n_cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux

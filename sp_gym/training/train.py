@@ -23,9 +23,10 @@ in training (on the arm it drifts back to leaning on the filter), so the best is
 With ``--eval-worker auto`` (the default) the evaluations run in a worker process forked at the
 start of training, on the machine's second CPU, while training goes on: the same files, bit for
 bit, as ``--eval-worker off`` (in this process), recorded under each evaluation's own step when
-its result arrives (:class:`~sp_gym.training.callbacks.ResumableEvalCallback`). ``auto`` evaluates
-in this process where there is one CPU, torch runs more than one thread or the process is a
-Ray worker (a study's trial); ``config.json`` records which (``eval_worker``) and why.
+its result arrives (:class:`~sp_gym.training.callbacks.ResumableEvalCallback`). ``auto``
+evaluates in this process off Linux, where there is one CPU, torch runs more than one thread or
+the process is a Ray worker (a study's trial); ``config.json`` records which (``eval_worker``)
+and why.
 
 The training envs run on one native vector env (``--vec native``, the default: one compiled
 call steps every env, :mod:`sp_gym.sb3`; one ``monitor/native.monitor.csv`` for all envs) or
@@ -119,8 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-worker", default="auto", choices=EVAL_WORKER_MODES,
                    help="run the periodic evaluations in a forked worker process while training "
                         "goes on (the same results; on: always, off: in this process, auto "
-                        "(default): where the machine has a second CPU, torch one thread and "
-                        "the process is not a Ray worker)")
+                        "(default): on Linux, where the machine has a second CPU, torch one "
+                        "thread and the process is not a Ray worker)")
     p.add_argument("--resume", action="store_true",
                    help="continue from the newest checkpoint in --out (same --env, --algo, "
                         "--filter, --eps, --eps-dist, --seed and hyperparameters as config.json)")
@@ -149,7 +150,7 @@ def resolve_eval_worker(args: argparse.Namespace) -> tuple[bool, str]:
     if args.eval_worker == "off":
         return False, "--eval-worker off"
     ok, why = eval_worker_available()
-    if args.eval_worker == "on" and not ok and why == "this platform cannot fork":
+    if args.eval_worker == "on" and why == "this platform cannot fork":
         raise InvalidParameterError(
             "--eval-worker on needs os.fork, which this platform lacks; use --eval-worker off")
     if args.eval_worker == "on":
