@@ -1157,6 +1157,45 @@ def test_evaluation_worker_failure_falls_back_in_process(tmp_path: Path, how: st
     np.testing.assert_equal(_params(broken / "model.zip"), _params(off / "model.zip"))
 
 
+def test_evaluation_worker_that_cannot_start_evaluates_in_process(tmp_path: Path) -> None:
+    def no_fork(self: Any) -> None:
+        raise OSError("no fork here")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(callbacks_script.ResumableEvalCallback, "_start_worker", no_fork)
+        with pytest.warns(RuntimeWarning, match="could not start the evaluation worker"):
+            failed = _eval_run(tmp_path, "failed", "on")
+    _assert_same_evaluations(failed, _eval_run(tmp_path, "off", "off"))
+
+
+def test_evaluation_worker_with_sac(tmp_path: Path) -> None:
+    """Off-policy models (SAC: actor, critics and target critics in the state dict; no
+    normalisation) evaluate in the worker with the in-process results."""
+    hp = write_hp(tmp_path / "hp.yaml", "sac")
+    runs = {}
+    for worker in ("on", "off"):
+        out = tmp_path / worker
+        argv = ["--env", TOY, "--algo", "sac", "--filter", "qp", "--eps", "0.05",
+                "--timesteps", "200", "--seed", "5", "--out", str(out), "--hyperparams",
+                str(hp), "--eval-freq", "100", "--eval-episodes", "2", "--checkpoint-freq", "0",
+                "--eval-worker", worker, *FAST]
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(gym.envs.registration.registry[TOY], "max_episode_steps", 20)
+            assert train_inprocess(argv)[0] == 0
+        runs[worker] = out
+    on, off = runs["on"], runs["off"]
+    assert read_config(on)["eval_worker"] is True
+    ea, eb = np.load(on / "evaluations.npz"), np.load(off / "evaluations.npz")
+    assert list(ea["timesteps"]) == [100, 200]
+    for key in ea.files:
+        np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
+    assert (on / "best.json").read_text() == (off / "best.json").read_text()
+    sac = sb3_class("sac")
+    pa = sac.load(str(on / "best_model.zip"), device="cpu").policy.state_dict()
+    pb = sac.load(str(off / "best_model.zip"), device="cpu").policy.state_dict()
+    assert pa.keys() == pb.keys() and all(bool((pa[k] == pb[k]).all()) for k in pa)
+
+
 def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import sys
     import types
@@ -1178,6 +1217,11 @@ def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     monkeypatch.setattr(torch, "get_num_threads", lambda: 2)
     assert available() == (False, "torch uses 2 threads")
     monkeypatch.setattr(torch, "get_num_threads", lambda: 1)
+    import multiprocessing
+
+    monkeypatch.setattr(multiprocessing.current_process(), "daemon", True)
+    assert available()[0] is False and "daemonic" in available()[1]
+    monkeypatch.setattr(multiprocessing.current_process(), "daemon", False)
     monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: True))
     assert available() == (False, "running inside Ray")
     # --eval-worker: off and no evaluation never fork; on forks even where auto would not
@@ -1188,7 +1232,6 @@ def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     assert resolve("on") == (True, "--eval-worker on")
     assert resolve("off") == (False, "--eval-worker off")
     assert resolve("on", eval_freq=0) == (False, "no periodic evaluation")
-    import multiprocessing
 
     monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
     assert available() == (False, "this platform cannot fork")

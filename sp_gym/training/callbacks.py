@@ -209,6 +209,8 @@ def eval_worker_available() -> tuple[bool, str]:
     ray = sys.modules.get("ray")
     if ray is not None and getattr(ray, "is_initialized", lambda: False)():
         return False, "running inside Ray"
+    if mp.current_process().daemon:
+        return False, "a daemonic process (e.g. a multiprocessing pool's) cannot start one"
     return True, "forked evaluation worker"
 
 
@@ -319,7 +321,12 @@ class ResumableEvalCallback(EvalCallback):
                                     "same type", category=UserWarning)
             super()._init_callback()
         if self.worker and self.eval_freq > 0 and self._conn is None:
-            self._start_worker()
+            try:
+                self._start_worker()
+            except Exception as exc:  # noqa: BLE001 (e.g. no fork here): evaluate in process
+                warnings.warn(f"sp_gym: could not start the evaluation worker ({exc!r}); "
+                              "evaluating in this process", RuntimeWarning, stacklevel=2)
+                self._stop_worker(wait=False)
 
     # -- the worker ----------------------------------------------------------------------------
     def _start_worker(self) -> None:
