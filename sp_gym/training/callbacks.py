@@ -345,17 +345,21 @@ class ResumableEvalCallback(EvalCallback):
         self._poller.register(parent.fileno(), select.POLLIN)
 
     def _evaluate_snapshot(self, params: dict[str, np.ndarray], stats: list[Any]) -> Any:
-        """(In the worker.) Load the parameters and statistics, evaluate, return the episode
-        returns, lengths, successes and the pickled evaluation env (``VecNormalize.save``'s
-        bytes) or ``None``."""
-        import torch as th
+        """(In the worker.) :meth:`_evaluate_params` on the worker's copy of the policy."""
+        return self._evaluate_params(self.model.policy, params, stats)
 
-        self.model.policy.load_state_dict({k: th.from_numpy(v) for k, v in params.items()})
-        for layer, (obs_rms, ret_rms) in zip(_vec_normalizes(self.eval_env), stats):
-            layer.obs_rms, layer.ret_rms = obs_rms, ret_rms
-        rewards, lengths, successes = self._run_evaluation(self.model)
+    def _evaluate_params(self, policy: Any, params: dict[str, np.ndarray],
+                         stats: list[Any]) -> Any:
+        """Load a snapshot's parameters into ``policy`` and its statistics into the evaluation
+        env, evaluate; return the episode returns, lengths, successes and the pickled
+        evaluation env (``VecNormalize.save``'s bytes) or ``None``."""
+        import torch as th
         from stable_baselines3.common.vec_env import VecNormalize
 
+        policy.load_state_dict({k: th.from_numpy(v) for k, v in params.items()})
+        for layer, (obs_rms, ret_rms) in zip(_vec_normalizes(self.eval_env), stats):
+            layer.obs_rms, layer.ret_rms = obs_rms, ret_rms
+        rewards, lengths, successes = self._run_evaluation(_PolicyModel(policy))
         state = pickle.dumps(self.eval_env) if isinstance(self.eval_env, VecNormalize) else None
         return rewards, lengths, successes, state
 
@@ -413,8 +417,7 @@ class ResumableEvalCallback(EvalCallback):
             first = next(iter(self._pending))
             assert seq == first, f"evaluation reply {seq} out of order (expected {first})"
             timesteps, zipped, _, _ = self._pending.pop(seq)
-            rewards, lengths, successes, state = payload
-            self._record(timesteps, rewards, lengths, successes, zipped, state)
+            self._record(timesteps, payload, zipped)
 
     def _worker_failed(self, why: str) -> None:
         """Stop the worker, warn, and run the pending evaluations in this process."""
@@ -427,22 +430,12 @@ class ResumableEvalCallback(EvalCallback):
             "this process from the start.", RuntimeWarning, stacklevel=2)
         self._stop_worker(wait=False)
         pending, self._pending = self._pending, {}
-        import torch as th
-        from stable_baselines3.common.vec_env import VecNormalize
-
         for timesteps, zipped, params, stats in pending.values():
-            # a copy of the policy with the snapshot's parameters (loading the zip would build
-            # a policy, whose initialisation draws from torch's global generator, and so change
-            # the training's next actions)
-            policy = deepcopy(self.model.policy)
-            policy.load_state_dict({k: th.from_numpy(v) for k, v in params.items()})
-            for layer, (obs_rms, ret_rms) in zip(_vec_normalizes(self.eval_env), stats):
-                layer.obs_rms, layer.ret_rms = deepcopy(obs_rms), deepcopy(ret_rms)
-            snapshot = _PolicyModel(policy)
-            rewards, lengths, successes = self._run_evaluation(snapshot)
-            state = pickle.dumps(self.eval_env) if isinstance(self.eval_env, VecNormalize) \
-                else None
-            self._record(timesteps, rewards, lengths, successes, zipped, state)
+            # into a copy of the policy (loading the zip would build a policy, whose
+            # initialisation draws from torch's global generator, and so change the training's
+            # next actions)
+            result = self._evaluate_params(deepcopy(self.model.policy), params, stats)
+            self._record(timesteps, result, zipped)
 
     def _stop_worker(self, wait: bool = True) -> None:
         """End the worker: ask it to exit and wait for it (``wait``), else terminate it."""
@@ -468,10 +461,12 @@ class ResumableEvalCallback(EvalCallback):
         self._pending.clear()
         self._stop_worker(wait=False)
 
-    def _record(self, timesteps: int, rewards: list[float], lengths: list[int],
-                successes: list[bool], zipped: bytes, state: bytes | None) -> None:
-        """What ``EvalCallback._on_step`` does with an evaluation's result, under the step
-        ``timesteps`` at which it was taken (SB3 2.x's order and keys)."""
+    def _record(self, timesteps: int, result: Any, zipped: bytes) -> None:
+        """What ``EvalCallback._on_step`` does with an evaluation's ``result`` (returns,
+        lengths, successes, pickled evaluation env: :meth:`_evaluate_params`), under the step
+        ``timesteps`` at which it was taken (SB3 2.x's order and keys); ``zipped`` is the model
+        as it was then."""
+        rewards, lengths, successes, state = result
         if self.log_path is not None:
             self.evaluations_timesteps.append(timesteps)
             self.evaluations_results.append(rewards)
