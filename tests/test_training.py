@@ -1237,6 +1237,10 @@ def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     assert available() == (False, "this platform cannot fork")
     with pytest.raises(InvalidParameterError, match="--eval-worker off"):
         resolve("on")
+    bad = tmp_path / "bad"
+    with pytest.raises(InvalidParameterError, match="os.fork"):
+        train_script.run(["--env", TOY, "--out", str(bad), "--eval-worker", "on", *FAST])
+    assert not bad.exists()  # refused before anything was written
     with pytest.raises(SystemExit):  # argparse: an unknown mode
         train_script.build_parser().parse_args(["--out", str(tmp_path), "--eval-worker", "yes"])
 

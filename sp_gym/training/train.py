@@ -506,6 +506,8 @@ def run(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     hp = validate(args)
     set_torch_threads(args.threads)
+    # (checked before prepare_run_dir touches --out; auto reads torch's thread count)
+    eval_worker, eval_worker_why = resolve_eval_worker(args)
     seed_everything(args.seed)
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.logger import configure
@@ -518,7 +520,6 @@ def run(argv: Sequence[str] | None = None) -> int:
     ckpt = prepare_run_dir(args, hp, out)
     out.mkdir(parents=True, exist_ok=True)
     # "vec": the vector env the run used (args.vec is None when --vec was not given)
-    eval_worker, eval_worker_why = resolve_eval_worker(args)
     config: dict[str, Any] = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:],
               "eval_worker": eval_worker, "eval_worker_reason": eval_worker_why}
