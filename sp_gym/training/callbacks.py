@@ -14,7 +14,7 @@ import warnings
 from collections import deque
 from copy import deepcopy
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
@@ -123,8 +123,7 @@ class DeterministicPredictor:
     and clips it to the action space, which is what ``predict`` returns
     (``benchmarks/eval_speed.py``: 260-360 against 770-860 us a call on one observation here).
     Everything else, and stochastic actions, goes to the model's own ``predict``.
-    Attributes other than ``predict`` are the model's, so the object stands in for the model
-    (``EvalCallback`` also saves it and reads its normalisation env through it).
+    Attributes other than ``predict`` are the model's, so the object stands in for the model.
 
     Call :meth:`eval_mode` before a loop (the model's training switches the mode back).
     """
@@ -354,14 +353,18 @@ class ResumableEvalCallback(EvalCallback):
         env, evaluate; return the episode returns, lengths, successes and the pickled
         evaluation env (``VecNormalize.save``'s bytes) or ``None``."""
         import torch as th
-        from stable_baselines3.common.vec_env import VecNormalize
 
         policy.load_state_dict({k: th.from_numpy(v) for k, v in params.items()})
         for layer, (obs_rms, ret_rms) in zip(_vec_normalizes(self.eval_env), stats):
             layer.obs_rms, layer.ret_rms = obs_rms, ret_rms
-        rewards, lengths, successes = self._run_evaluation(_PolicyModel(policy))
-        state = pickle.dumps(self.eval_env) if isinstance(self.eval_env, VecNormalize) else None
-        return rewards, lengths, successes, state
+        return (*self._run_evaluation(_PolicyModel(policy)), self._eval_env_state())
+
+    def _eval_env_state(self) -> bytes | None:
+        """The evaluation env as ``VecNormalize.save`` pickles it (``best_vecnormalize.pkl``),
+        or ``None`` without normalisation."""
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        return pickle.dumps(self.eval_env) if isinstance(self.eval_env, VecNormalize) else None
 
     def _run_evaluation(self, model: Any) -> tuple[list[float], list[int], list[bool]]:
         """``EvalCallback``'s ``evaluate_policy`` call, through the lean predictor."""
@@ -377,20 +380,35 @@ class ResumableEvalCallback(EvalCallback):
         assert isinstance(rewards, list) and isinstance(lengths, list)
         return rewards, lengths, list(self._is_success_buffer)
 
-    def _submit(self) -> None:
-        """Send the current policy to the worker and keep what recording its result needs."""
+    def _sync_normalization(self) -> None:
+        """``EvalCallback``'s copy of the training env's statistics into the evaluation env
+        (deep copies: later syncs replace them, never change them)."""
         from stable_baselines3.common.vec_env import sync_envs_normalization
 
         if self.model.get_vec_normalize_env() is not None:
-            sync_envs_normalization(self.training_env, self.eval_env)  # this process's copy
-        stats = [(deepcopy(v.obs_rms), deepcopy(v.ret_rms))
-                 for v in _vec_normalizes(self.eval_env)]
+            sync_envs_normalization(self.training_env, self.eval_env)
+
+    def _model_zip(self) -> bytes:
+        """``model.save``'s file, in memory."""
+        buf = io.BytesIO()
+        self.model.save(buf)
+        return buf.getvalue()
+
+    def _evaluate_here(self) -> None:
+        """Evaluate the model now, in this process, and record the result."""
+        self._sync_normalization()
+        result = (*self._run_evaluation(self.model), self._eval_env_state())
+        self._record(int(self.num_timesteps), result, self._model_zip)
+
+    def _submit(self) -> None:
+        """Send the current policy to the worker and keep what recording its result needs."""
+        self._sync_normalization()  # this process's copy of the evaluation env
+        stats = [(v.obs_rms, v.ret_rms) for v in _vec_normalizes(self.eval_env)]
         params = {k: v.detach().cpu().numpy().copy()
                   for k, v in self.model.policy.state_dict().items()}
-        buf = io.BytesIO()
-        self.model.save(buf)  # the model as evaluated: best_model.zip if this one is best
         self._seq += 1
-        self._pending[self._seq] = (int(self.num_timesteps), buf.getvalue(), params, stats)
+        # the model as evaluated: best_model.zip if this evaluation turns out best
+        self._pending[self._seq] = (int(self.num_timesteps), self._model_zip(), params, stats)
         try:
             self._conn.send((self._seq, params, stats))
         except (BrokenPipeError, OSError) as exc:
@@ -461,11 +479,12 @@ class ResumableEvalCallback(EvalCallback):
         self._pending.clear()
         self._stop_worker(wait=False)
 
-    def _record(self, timesteps: int, result: Any, zipped: bytes) -> None:
+    def _record(self, timesteps: int, result: Any,
+                model_zip: bytes | Callable[[], bytes]) -> None:
         """What ``EvalCallback._on_step`` does with an evaluation's ``result`` (returns,
         lengths, successes, pickled evaluation env: :meth:`_evaluate_params`), under the step
-        ``timesteps`` at which it was taken (SB3 2.x's order and keys); ``zipped`` is the model
-        as it was then."""
+        ``timesteps`` at which it was taken (SB3 2.x's order and keys); ``model_zip`` is the model
+        as it was then, or makes it (called only for a new best)."""
         rewards, lengths, successes, state = result
         if self.log_path is not None:
             self.evaluations_timesteps.append(timesteps)
@@ -493,7 +512,7 @@ class ResumableEvalCallback(EvalCallback):
                 path = Path(self.best_model_save_path) / "best_model.zip"
                 fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
                 with os.fdopen(fd, "wb") as fh:
-                    fh.write(zipped)
+                    fh.write(model_zip if isinstance(model_zip, bytes) else model_zip())
                 os.replace(tmp, path)
             self.best_mean_reward = mean_reward
             if self.callback_on_new_best is not None:
@@ -519,21 +538,9 @@ class ResumableEvalCallback(EvalCallback):
                     self._submit()
                     return self._continue
         if evaluating:
-            self.last_eval_timesteps, self.last_eval_vecnormalize = int(self.num_timesteps), None
-            model = self.model
-            predictor = DeterministicPredictor(model)
-            predictor.eval_mode()
-            # the predictor stands in for the model during SB3's evaluation (evaluate_policy,
-            # model.save, get_vec_normalize_env, the logger), then the model is put back
-            self.model = predictor  # type: ignore[assignment]
-            try:
-                result = super()._on_step()
-            finally:
-                self.model = model
-        else:
-            result = super()._on_step()
-        self._publish_npz()
-        return result and self._continue
+            # (EvalCallback._on_step does nothing else: its whole body is this evaluation)
+            self._evaluate_here()
+        return self._continue
 
     def _on_training_end(self) -> None:
         if self._conn is not None:
