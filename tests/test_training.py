@@ -346,8 +346,8 @@ def test_resume_restores_replay_buffer(tmp_path: Path) -> None:
 # Seeded reproducibility
 # ---------------------------------------------------------------------------------------------
 
-def _params(path: Path) -> dict[str, np.ndarray]:
-    model = sb3_class("ppo").load(str(path), device="cpu")
+def _params(path: Path, algo: str = "ppo") -> dict[str, np.ndarray]:
+    model = sb3_class(algo).load(str(path), device="cpu")
     return {k: v.detach().numpy().copy() for k, v in model.policy.state_dict().items()}
 
 
@@ -1069,10 +1069,9 @@ def _eval_run(tmp_path: Path, name: str, worker: str, seed: int = 4) -> Path:
     return out
 
 
-def _assert_same_evaluations(a: Path, b: Path) -> None:
+def _assert_same_evaluations(a: Path, b: Path, algo: str = "ppo") -> None:
     """The two runs' evaluation outputs are the same, bit for bit (the model zips hold save
     times, so their parameters are compared)."""
-    import pickle
 
     ea, eb = np.load(a / "evaluations.npz"), np.load(b / "evaluations.npz")
     assert ea.files == eb.files
@@ -1080,7 +1079,23 @@ def _assert_same_evaluations(a: Path, b: Path) -> None:
         np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
     assert json.loads((a / "best.json").read_text()) == json.loads((b / "best.json").read_text())
     for name in ("best_model.zip", "model.zip"):
-        np.testing.assert_equal(_params(a / name), _params(b / name), err_msg=name)
+        np.testing.assert_equal(_params(a / name, algo), _params(b / name, algo), err_msg=name)
+    if not (a / "best_vecnormalize.pkl").exists():  # no normalisation: nothing more to compare
+        assert not (b / "best_vecnormalize.pkl").exists()
+    else:
+        _assert_same_statistics(a, b)
+    # the logger's eval rows: the same values under the same steps
+    def rows(run: Path) -> list[tuple[str, str]]:
+        with (run / "progress.csv").open() as fh:
+            return [(r["time/total_timesteps"], r["eval/mean_reward"])
+                    for r in csv.DictReader(fh) if r.get("eval/mean_reward")]
+    assert rows(a) == rows(b) and len(rows(a)) == len(ea["timesteps"])
+
+
+def _assert_same_statistics(a: Path, b: Path) -> None:
+    """The two runs' ``best_vecnormalize.pkl`` hold the same statistics and last observation."""
+    import pickle
+
     sa = pickle.loads((a / "best_vecnormalize.pkl").read_bytes()).__dict__
     sb = pickle.loads((b / "best_vecnormalize.pkl").read_bytes()).__dict__
     assert sa.keys() == sb.keys()
@@ -1088,12 +1103,6 @@ def _assert_same_evaluations(a: Path, b: Path) -> None:
         for attr in ("mean", "var", "count"):
             np.testing.assert_array_equal(getattr(sa[key], attr), getattr(sb[key], attr))
     np.testing.assert_array_equal(sa["old_obs"], sb["old_obs"])  # the last evaluation step's
-    # the logger's eval rows: the same values under the same steps
-    def rows(run: Path) -> list[tuple[str, str]]:
-        with (run / "progress.csv").open() as fh:
-            return [(r["time/total_timesteps"], r["eval/mean_reward"])
-                    for r in csv.DictReader(fh) if r.get("eval/mean_reward")]
-    assert rows(a) == rows(b) and len(rows(a)) == len(ea["timesteps"])
 
 
 def test_evaluation_worker_gives_the_in_process_results(tmp_path: Path) -> None:
@@ -1185,15 +1194,8 @@ def test_evaluation_worker_with_sac(tmp_path: Path) -> None:
         runs[worker] = out
     on, off = runs["on"], runs["off"]
     assert read_config(on)["eval_worker"] is True
-    ea, eb = np.load(on / "evaluations.npz"), np.load(off / "evaluations.npz")
-    assert list(ea["timesteps"]) == [100, 200]
-    for key in ea.files:
-        np.testing.assert_array_equal(ea[key], eb[key], err_msg=key)
-    assert (on / "best.json").read_text() == (off / "best.json").read_text()
-    sac = sb3_class("sac")
-    pa = sac.load(str(on / "best_model.zip"), device="cpu").policy.state_dict()
-    pb = sac.load(str(off / "best_model.zip"), device="cpu").policy.state_dict()
-    assert pa.keys() == pb.keys() and all(bool((pa[k] == pb[k]).all()) for k in pa)
+    assert list(np.load(on / "evaluations.npz")["timesteps"]) == [100, 200]
+    _assert_same_evaluations(on, off, "sac")
 
 
 def test_eval_worker_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
