@@ -34,7 +34,9 @@ as single envs in SB3's ``DummyVecEnv`` (``--vec dummy``: one ``monitor/<rank>.m
 per env). Both build the same wrappers and, with the same seeds, give the same transitions;
 ``--eps-dist`` (a per-episode ``eps``) needs ``--vec dummy`` and is what it defaults to there.
 The evaluation env is one single env in a ``DummyVecEnv`` under either ``--vec`` (for one env
-the faster stack, with the same transitions).
+the faster stack, with the same transitions). PPO trains as
+:class:`~sp_gym.training.lean_ppo.LeanPPO`: SB3's PPO with a leaner policy call in its
+rollouts, the same run bit for bit (``model.zip`` is a PPO zip).
 
 rl-zoo3 users get the same wrapper stack (filter, monitor, rescaling, penalty; SB3's Monitor
 outermost) and algorithm keywords from the files in :mod:`sp_gym.training.zoo`
@@ -241,8 +243,18 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
     return DummyVecEnv([factory(r) for r in range(n_envs)])
 
 
-def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
+def algo_class(algo: str) -> Any:
+    """The SB3 class that trains ``algo``: :class:`~sp_gym.training.lean_ppo.LeanPPO` for PPO
+    (SB3's PPO, the same run bit for bit with a leaner rollout; its zips are PPO zips), SB3's
+    SAC and TD3."""
     import stable_baselines3 as sb3
+
+    from sp_gym.training.lean_ppo import LeanPPO
+
+    return {"ppo": LeanPPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
+
+
+def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Path) -> Any:
     from stable_baselines3.common.noise import NormalActionNoise
 
     kwargs = {k: v for k, v in hp.items() if k not in NON_ALGO_KEYS}
@@ -255,7 +267,7 @@ def build_model(args: argparse.Namespace, hp: dict[str, Any], venv: Any, out: Pa
         n = venv.action_space.shape[0]
         kwargs["action_noise"] = NormalActionNoise(np.zeros(n),
                                                    float(hp["action_noise_std"]) * np.ones(n))
-    cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
+    cls = algo_class(args.algo)
     return cls(hp.get("policy", "MlpPolicy"), venv, seed=args.seed, verbose=0,
                tensorboard_log=str(out / "tb"), **kwargs)
 
@@ -533,10 +545,7 @@ def run(argv: Sequence[str] | None = None) -> int:
             venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=hp.get("gamma", 0.99))
         venv = lean_vec_normalize(venv)  # the same numbers, less Python per step
     if ckpt is not None:
-        import stable_baselines3 as sb3
-
-        cls: Any = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[args.algo]
-        model = cls.load(str(ckpt), env=venv, tensorboard_log=str(out / "tb"))
+        model = algo_class(args.algo).load(str(ckpt), env=venv, tensorboard_log=str(out / "tb"))
         buf = ckpt.with_name(ckpt.stem.replace("model_", "model_replay_buffer_", 1) + ".pkl")
         if buf.exists() and hasattr(model, "load_replay_buffer"):
             model.load_replay_buffer(str(buf))

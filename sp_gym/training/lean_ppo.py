@@ -1,0 +1,228 @@
+"""PPO with a leaner rollout: the same training, bit for bit, with less torch per env step.
+
+SB3's ``collect_rollouts`` calls the policy once per vector step, and on a batch of a few
+observations that call is mostly per-call overhead, not arithmetic: ``ActorCriticPolicy.forward``
+goes through eight ``nn.Module`` calls, builds a ``torch.distributions.Normal`` (validating its
+arguments), samples from it and validates the sample again for ``log_prob``. ``sp-gym train``'s
+rollouts step the compiled batch, so at 4 envs this call was as expensive as the env step itself
+(about 370 of 1600 us per vector step here, ``benchmarks/lean_ppo.py``).
+
+:class:`LeanPPO` is SB3's ``PPO`` with :meth:`LeanPPO.collect_rollouts` computing that call with
+the same tensor operations, in the same order, on the same parameters and with the same draws
+from torch's generator, without the module and distribution machinery (:func:`rollout_step`):
+the actions, values and log-probabilities are the same bits, so a run is the same run
+(``tests/test_lean_ppo.py`` trains both and compares every parameter). Anything it does not
+cover (another policy class or distribution, gSDE, custom feature extractors or layers) takes
+SB3's own ``collect_rollouts``. The model is a ``PPO`` in every other respect: ``save`` writes
+the same zip, which ``PPO.load`` reads (the zip does not record the algorithm's class).
+
+The rollout loop itself is stable-baselines3's (``OnPolicyAlgorithm.collect_rollouts`` of SB3
+2.9, MIT licence), with the policy call replaced.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import is_image_space
+from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecEnv
+
+__all__ = ["LeanPPO", "RolloutStep", "rollout_step"]
+
+#: ``math.log(math.sqrt(2 * math.pi))``, the constant of ``torch.distributions.Normal.log_prob``
+_LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+
+#: Activation modules and the function their ``forward`` calls (the same kernel, no module call).
+_ACTIVATIONS: dict[type, Callable[[th.Tensor], th.Tensor]] = {
+    th.nn.Tanh: th.tanh,
+    th.nn.ReLU: F.relu,
+    th.nn.Sigmoid: th.sigmoid,
+    th.nn.ELU: F.elu,
+    th.nn.GELU: F.gelu,
+    th.nn.SiLU: F.silu,
+    th.nn.LeakyReLU: F.leaky_relu,
+}
+
+Layer = tuple[Any, ...]
+
+
+def _plain_layers(net: th.nn.Module) -> list[Layer] | None:
+    """``net`` (an ``nn.Sequential``) as ``("linear", module)`` / ``("act", fn)`` steps, or
+    ``None`` if a layer is anything else or an activation has non-default arguments."""
+    if type(net) is not th.nn.Sequential:
+        return None
+    layers: list[Layer] = []
+    for layer in net:
+        if type(layer) is th.nn.Linear:
+            layers.append(("linear", layer))
+        elif type(layer) in _ACTIVATIONS and _default_activation(layer):
+            layers.append(("act", _ACTIVATIONS[type(layer)]))
+        else:
+            return None
+        if layer._forward_hooks or layer._forward_pre_hooks:  # hooks would be skipped
+            return None
+    return layers
+
+
+def _default_activation(layer: th.nn.Module) -> bool:
+    """Whether ``layer``'s ``forward`` is its function at the default arguments."""
+    if isinstance(layer, (th.nn.ReLU, th.nn.SiLU)):
+        return not layer.inplace
+    if isinstance(layer, th.nn.ELU):
+        return layer.alpha == 1.0 and not layer.inplace
+    if isinstance(layer, th.nn.LeakyReLU):
+        return layer.negative_slope == 0.01 and not layer.inplace
+    if isinstance(layer, th.nn.GELU):
+        return layer.approximate == "none"
+    return True
+
+
+def _run(layers: list[Layer], x: th.Tensor) -> th.Tensor:
+    for kind, op in layers:
+        x = F.linear(x, op.weight, op.bias) if kind == "linear" else op(x)
+    return x
+
+
+def rollout_step(policy: Any) -> RolloutStep | None:
+    """``policy(obs)`` (``ActorCriticPolicy.forward``: sampled actions, values, log-probability)
+    without SB3's module and distribution machinery, or ``None`` where it does not apply.
+
+    It applies to an ``ActorCriticPolicy`` (SB3's own class, e.g. PPO's ``MlpPolicy``) with a
+    diagonal Gaussian (Box actions, no gSDE, no squashing), Box observations (not images) through
+    ``FlattenExtractor``, an ``MlpExtractor`` of ``Linear`` layers and plain activations and
+    ``Linear`` action and value heads, none of them with hooks. It computes::
+
+        features = obs.float().flatten(1)
+        latent_pi, latent_vf = policy_net(features), value_net(features)
+        values = value_head(latent_vf);  mean = action_net(latent_pi)
+        std = ones_like(mean) * log_std.exp()
+        actions = mean + normal_like(mean) * std                  # Normal.rsample
+        log_prob = (-(actions - mean)**2 / (2 * std**2) - std.log() - log(sqrt(2 pi))).sum(1)
+
+    with the operations, their order and the generator draw of SB3 and torch (SB3 2.9,
+    torch 2.x), so the results are the same bits. Call it under ``torch.no_grad()``.
+    """
+    ok = (type(policy) is ActorCriticPolicy
+          and type(policy.action_dist) is DiagGaussianDistribution
+          and not policy.use_sde and not policy.squash_output
+          and isinstance(policy.observation_space, spaces.Box)
+          and isinstance(policy.action_space, spaces.Box)
+          and not is_image_space(policy.observation_space)  # (no /255 nor CNN here)
+          and type(policy.mlp_extractor) is MlpExtractor
+          and type(policy.action_net) is th.nn.Linear and type(policy.value_net) is th.nn.Linear
+          and all(type(e) is FlattenExtractor for e in (policy.pi_features_extractor,
+                                                        policy.vf_features_extractor))
+          and not any(m._forward_hooks or m._forward_pre_hooks for m in policy.modules()))
+    if not ok:
+        return None
+    pi = _plain_layers(policy.mlp_extractor.policy_net)
+    vf = _plain_layers(policy.mlp_extractor.value_net)
+    if pi is None or vf is None:
+        return None
+    return RolloutStep(policy, pi, vf)
+
+
+class RolloutStep:
+    """The policy call of :func:`rollout_step` (build it with that function)."""
+
+    def __init__(self, policy: ActorCriticPolicy, pi: list[Layer], vf: list[Layer]) -> None:
+        self.policy, self._pi, self._vf = policy, pi, vf
+        self._action_shape = (-1, *policy.action_space.shape)  # type: ignore[misc]
+        self._last_mean: th.Tensor | None = None
+
+    def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        policy = self.policy
+        features = obs.float().flatten(1)  # preprocess_obs (Box) + FlattenExtractor
+        latent_pi, latent_vf = _run(self._pi, features), _run(self._vf, features)
+        values = F.linear(latent_vf, policy.value_net.weight, policy.value_net.bias)
+        mean = F.linear(latent_pi, policy.action_net.weight, policy.action_net.bias)
+        std = th.ones_like(mean) * policy.log_std.exp()
+        noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_()
+        actions = mean + noise * std
+        log_prob = -((actions - mean) ** 2) / (2 * std ** 2) - std.log() - _LOG_SQRT_2PI
+        self._last_mean = mean
+        return actions.reshape(self._action_shape), values, log_prob.sum(dim=1)
+
+    def settle(self) -> None:
+        """Leave ``policy.action_dist`` as SB3's forward would after the last call: holding
+        that call's ``Normal`` (under ``torch.no_grad()``)."""
+        if self._last_mean is not None:
+            self.policy.action_dist.proba_distribution(  # type: ignore[call-arg]
+                self._last_mean, self.policy.log_std)
+
+
+class LeanPPO(PPO):
+    """SB3's ``PPO``, with its rollouts' policy calls through :func:`rollout_step`: the same
+    run bit for bit, faster per env step (see the module docstring). A drop-in for ``PPO``
+    (the same arguments; ``LeanPPO.load`` reads any PPO zip and ``PPO.load`` reads its)."""
+
+    def collect_rollouts(self, env: VecEnv, callback: BaseCallback,
+                         rollout_buffer: RolloutBuffer, n_rollout_steps: int) -> bool:
+        step = rollout_step(self.policy)
+        if step is None:  # anything rollout_step does not cover: SB3's own loop
+            return super().collect_rollouts(env, callback, rollout_buffer, n_rollout_steps)
+        assert self._last_obs is not None, "No previous observation was provided"
+        # the loop of OnPolicyAlgorithm.collect_rollouts (SB3 2.9) without gSDE (rollout_step
+        # refuses it), discrete actions and squashing, with self.policy(obs_tensor) -> step
+        self.policy.set_training_mode(False)
+        # SB3's forward replaces action_dist.distribution at every step; this loop does not
+        # build one, so that of the last training minibatch (tensors of an autograd graph,
+        # which deepcopy refuses) is dropped here and the last step's is set at the end
+        self.policy.action_dist.distribution = None
+        n_steps = 0
+        rollout_buffer.reset()
+        callback.on_rollout_start()
+        box: Any = self.action_space  # a Box (rollout_step checked)
+        low, high = box.low, box.high
+        while n_steps < n_rollout_steps:
+            with th.no_grad():
+                obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
+                actions, values, log_probs = step(obs_tensor)  # type: ignore[arg-type]
+            actions = actions.cpu().numpy()
+            # clip: the Gaussian is unbounded
+            clipped_actions = np.clip(actions, low, high)
+            new_obs, rewards, dones, infos = env.step(clipped_actions)
+            self.num_timesteps += env.num_envs
+            # callbacks see the loop's variables under SB3's names
+            callback.update_locals(locals())
+            if not callback.on_step():
+                with th.no_grad():
+                    step.settle()
+                return False
+            self._update_info_buffer(infos, dones)
+            n_steps += 1
+            # timeouts: bootstrap with the value function (SB3 issue #633)
+            for idx, done in enumerate(dones):
+                if (done and infos[idx].get("terminal_observation") is not None
+                        and infos[idx].get("TimeLimit.truncated", False)):
+                    terminal_obs = self.policy.obs_to_tensor(infos[idx]["terminal_observation"])[0]
+                    with th.no_grad():
+                        terminal_value = self.policy.predict_values(
+                            terminal_obs)[0]  # type: ignore[arg-type]
+                    rewards[idx] += self.gamma * terminal_value
+            rollout_buffer.add(self._last_obs, actions, rewards,  # type: ignore[arg-type]
+                               self._last_episode_starts, values,  # type: ignore[arg-type]
+                               log_probs)
+            self._last_obs = new_obs  # type: ignore[assignment]
+            self._last_episode_starts = dones
+        with th.no_grad():  # the value of the last step
+            step.settle()
+            values = self.policy.predict_values(
+                obs_as_tensor(new_obs, self.device))  # type: ignore[arg-type]
+        rollout_buffer.compute_returns_and_advantage(last_values=values, dones=dones)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        return True
