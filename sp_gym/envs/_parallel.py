@@ -392,8 +392,11 @@ class ProcessBatchStepper:
         self._blocks[key] = shm
         # numpy keeps no buffer export of a plain buffer object, so unmapping it would leave
         # the array dangling; a ctypes view holds the export for as long as the array lives
-        raw = (ctypes.c_char * nbytes).from_buffer(shm.buf)
-        arr = np.frombuffer(raw, dtype=dtype, count=int(np.prod(shape))).reshape(shape)
+        buf = shm.buf
+        assert buf is not None, "a new shared-memory block is mapped"
+        raw = (ctypes.c_char * nbytes).from_buffer(buf)
+        arr = np.frombuffer(raw, dtype=dtype,  # type: ignore[call-overload]
+                            count=int(np.prod(shape))).reshape(shape)
         arr[...] = 0
         self._arrays[key] = arr
         self._specs[key] = (shm.name, tuple(shape), np.dtype(dtype).str, bool(whole))
