@@ -5,8 +5,8 @@
 Prints microseconds per step (best of 5 repeats of 5000 steps) and the ratio for:
 
 1. SB3's ``VecNormalize`` against :class:`sp_gym.sb3.LeanVecNormalize` (the same numbers bit
-   for bit, ``tests/test_sb3.py``) over a stub ``VecEnv`` of 4 and 16 envs that returns fixed
-   arrays (so only the normaliser is timed);
+   for bit, ``tests/test_sb3.py``; a training step is one compiled call) over a stub ``VecEnv``
+   of 4 and 16 envs that returns fixed arrays (so only the normaliser is timed);
 2. ``SafetyStatsCallback.on_step`` as it was (three logger records over the 100-episode window
    every step, ``sp_gym/training/callbacks.py`` before 2026-12-18) against the current one
    (records once per rollout), on 4 envs with no episode ending.

@@ -348,6 +348,12 @@ def _lean_vec_normalize_class() -> type:
     from stable_baselines3.common.running_mean_std import RunningMeanStd
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from sp_gym._jit import is_compiled
+    from sp_gym._normalize import normalize_step as kernel
+
+    # (uncompiled, the kernel's Python loops would be slower than numpy's calls)
+    normalize_step = kernel if is_compiled(kernel) else None
+
     def update(rms: RunningMeanStd, arr: np.ndarray) -> None:
         if type(rms).update is not RunningMeanStd.update:  # a user's own statistics
             rms.update(arr)
@@ -356,10 +362,14 @@ def _lean_vec_normalize_class() -> type:
         rms.update_from_moments(mean, var, arr.shape[0])
 
     class LeanVecNormalize(VecNormalize):
-        """SB3's ``VecNormalize`` with the same numbers, bit for bit, and less Python per step:
-        ``benchmarks/vec_normalize.py`` times it at 0.72-0.89 of SB3's 145-214 us a step on 4
-        envs. It skips ``np.mean``/``np.var``'s argument handling and a ``deepcopy`` of the
-        observations; what remains is numpy's cost per call on arrays of a few rows.
+        """SB3's ``VecNormalize`` with the same numbers, bit for bit, and less Python per step.
+
+        A training step with float32 Box observations and both normalisations on is one
+        compiled call (:func:`sp_gym._normalize.normalize_step`: the same floating-point
+        operations in the same order as SB3 and numpy); ``benchmarks/vec_normalize.py`` times
+        it at 14.5 against SB3's 93 us a step on 4 envs (0.16x). Other steps (evaluation,
+        one normalisation off, numba disabled) skip ``np.mean``/``np.var``'s argument handling
+        and a ``deepcopy`` of the observations (0.72-0.89x of SB3's).
 
         Box observations take the lean path; dict observations (and a custom ``obs_rms``)
         SB3's own. It pickles as a plain ``VecNormalize`` (``save`` writes a file that SB3,
@@ -379,6 +389,15 @@ def _lean_vec_normalize_class() -> type:
             obs, rewards, dones, infos = self.venv.step_wait()
             self.old_obs = obs
             self.old_reward = rewards
+            compiled = self._compiled_step(obs, rewards, dones)
+            if compiled is not None:
+                obs, rewards = compiled
+                if dones.any():
+                    for idx in np.flatnonzero(dones).tolist():
+                        if "terminal_observation" in infos[idx]:
+                            infos[idx]["terminal_observation"] = self._normalize_array(
+                                infos[idx]["terminal_observation"])
+                return obs, rewards, dones, infos
             if self.training and self.norm_obs:
                 update(self.obs_rms, obs)  # type: ignore[arg-type]
             obs = self._normalize_array(obs)
@@ -393,6 +412,48 @@ def _lean_vec_normalize_class() -> type:
                             infos[idx]["terminal_observation"])
             self.returns[dones] = 0
             return obs, rewards, dones, infos
+
+        def _compiled_step(self, obs: Any, rewards: Any,
+                           dones: Any) -> tuple[np.ndarray, np.ndarray] | None:
+            """The training step's arithmetic in one compiled call
+            (:func:`sp_gym._normalize.normalize_step`, the same bits) where it applies: float32
+            observations ``(n, d)`` and rewards, training, both normalisations on, SB3's own
+            statistics. Returns the normalised observations and rewards (and has updated the
+            statistics and returns), or ``None`` where it does not apply (nothing changed)."""
+            if not (normalize_step is not None and self.training and self.norm_obs
+                    and self.norm_reward):
+                return None
+            obs_rms, ret_rms = self.obs_rms, self.ret_rms
+            if not (isinstance(obs, np.ndarray)
+                    and obs.dtype == np.float32 and obs.ndim == 2
+                    and isinstance(rewards, np.ndarray) and rewards.dtype == np.float32
+                    and rewards.shape == (obs.shape[0],) and dones.shape == rewards.shape
+                    and type(obs_rms) is RunningMeanStd and type(ret_rms) is RunningMeanStd
+                    and np.shape(obs_rms.mean) == obs.shape[1:] and np.ndim(ret_rms.mean) == 0
+                    and isinstance(self.returns, np.ndarray)
+                    and self.returns.shape == rewards.shape):
+                return None
+            n, d = obs.shape
+            counts = np.array([obs_rms.count, ret_rms.count], dtype=np.float64)
+            returns = self.returns.astype(np.float64)  # (SB3 rebinds it every step)
+            new = np.empty(2 * d + 2)
+            obs_out = np.empty((n, d), dtype=np.float32)
+            rew_out = np.empty(n, dtype=np.float32)
+            normalize_step(np.ascontiguousarray(obs), np.ascontiguousarray(rewards),
+                           np.ascontiguousarray(dones, dtype=np.bool_),
+                           np.asarray(obs_rms.mean, dtype=np.float64),
+                           np.asarray(obs_rms.var, dtype=np.float64),
+                           np.asarray(ret_rms.mean, dtype=np.float64).reshape(1),
+                           np.asarray(ret_rms.var, dtype=np.float64).reshape(1),
+                           counts, returns, float(self.gamma), float(self.epsilon),
+                           float(self.clip_obs), float(self.clip_reward), np.empty(2 * d + n),
+                           obs_out, rew_out, new[:d], new[d:2 * d], new[2 * d:2 * d + 1],
+                           new[2 * d + 1:])
+            obs_rms.mean, obs_rms.var = new[:d], new[d:2 * d]
+            ret_rms.mean, ret_rms.var = new[2 * d], new[2 * d + 1]
+            obs_rms.count, ret_rms.count = float(counts[0]), float(counts[1])
+            self.returns = returns
+            return obs_out, rew_out
 
         def normalize_obs(self, obs: Any) -> Any:
             if not isinstance(obs, np.ndarray) or not self._lean():

@@ -488,20 +488,33 @@ def _assert_same_stats(a: Any, b: Any, returns: bool = True) -> None:
         np.testing.assert_array_equal(a.returns, b.returns)
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"norm_reward": False}, {"norm_obs": False},
-                                    {"training": False}, {"clip_obs": 0.5, "gamma": 0.9}])
-def test_lean_vec_normalize_matches_sb3_bit_for_bit(kwargs):
+@pytest.mark.parametrize("kwargs, n", [({}, 4), ({"norm_reward": False}, 4),
+                                       ({"norm_obs": False}, 4), ({"training": False}, 4),
+                                       ({"clip_obs": 0.5, "gamma": 0.9}, 4),
+                                       # batch sizes across numpy's pairwise-sum branches
+                                       ({}, 1), ({}, 3), ({}, 9), ({}, 17), ({}, 130)])
+def test_lean_vec_normalize_matches_sb3_bit_for_bit(kwargs, n, monkeypatch):
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from sp_gym._jit import HAVE_NUMBA
     from sp_gym.sb3 import LeanVecNormalize, lean_vec_normalize
 
-    ref = VecNormalize(_scripted_vec_env(), **kwargs)
-    lean = lean_vec_normalize(VecNormalize(_scripted_vec_env(), **kwargs))
+    compiled = []  # which steps took the one-call kernel
+    original = LeanVecNormalize._compiled_step
+
+    def spy(self, *args):
+        out = original(self, *args)
+        compiled.append(out is not None)
+        return out
+
+    monkeypatch.setattr(LeanVecNormalize, "_compiled_step", spy)
+    ref = VecNormalize(_scripted_vec_env(n), **kwargs)
+    lean = lean_vec_normalize(VecNormalize(_scripted_vec_env(n), **kwargs))
     assert type(lean) is LeanVecNormalize and isinstance(lean, VecNormalize)
     np.testing.assert_array_equal(ref.reset(), lean.reset())
     ends = 0
     for _ in range(200):
-        a = np.zeros((4, 1), np.float32)
+        a = np.zeros((n, 1), np.float32)
         (oa, ra, da, ia), (ob, rb, db, ib) = ref.step(a), lean.step(a)
         assert oa.dtype == ob.dtype and ra.dtype == rb.dtype
         np.testing.assert_array_equal(oa, ob)
@@ -516,7 +529,12 @@ def test_lean_vec_normalize_matches_sb3_bit_for_bit(kwargs):
         np.testing.assert_array_equal(ref.get_original_obs(), lean.get_original_obs())
         np.testing.assert_array_equal(ref.get_original_reward(), lean.get_original_reward())
         _assert_same_stats(ref, lean)
-    assert ends > 50
+    assert ends > 10 * n
+    # the kernel where it applies (numba compiled; else numpy's calls)
+    assert len(compiled) == 200
+    applies = HAVE_NUMBA and all(kwargs.get(k, True)
+                                 for k in ("training", "norm_obs", "norm_reward"))
+    assert all(compiled) if applies else not any(compiled)
     probe = np.linspace(-5, 5, 20, dtype=np.float32).reshape(4, 5)
     np.testing.assert_array_equal(ref.normalize_obs(probe), lean.normalize_obs(probe))
     assert lean.normalize_obs(probe) is not probe
