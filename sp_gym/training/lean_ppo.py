@@ -136,12 +136,23 @@ def rollout_step(policy: Any) -> RolloutStep | None:
 
 
 class RolloutStep:
-    """The policy call of :func:`rollout_step` (build it with that function)."""
+    """The policy call of :func:`rollout_step` (build it with that function, once per rollout:
+    it keeps the Gaussian's scale terms of the policy's ``log_std`` at that time)."""
 
     def __init__(self, policy: ActorCriticPolicy, pi: list[Layer], vf: list[Layer]) -> None:
         self.policy, self._pi, self._vf = policy, pi, vf
         self._action_shape = (-1, *policy.action_space.shape)  # type: ignore[misc]
         self._last_mean: th.Tensor | None = None
+        # the Gaussian's scale terms, which depend only on log_std (fixed during a rollout)
+        # and the batch shape: the same tensors SB3 recomputes at every call
+        self._scale: tuple[th.Tensor, th.Tensor, th.Tensor] | None = None
+
+    def _scale_terms(self, mean: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """``(std, 2 * std**2, std.log())`` for a batch shaped like ``mean``."""
+        if self._scale is None or self._scale[0].shape != mean.shape:
+            std = th.ones_like(mean) * self.policy.log_std.exp()
+            self._scale = (std, 2 * std ** 2, std.log())
+        return self._scale
 
     def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
         policy = self.policy
@@ -149,10 +160,10 @@ class RolloutStep:
         latent_pi, latent_vf = _run(self._pi, features), _run(self._vf, features)
         values = F.linear(latent_vf, policy.value_net.weight, policy.value_net.bias)
         mean = F.linear(latent_pi, policy.action_net.weight, policy.action_net.bias)
-        std = th.ones_like(mean) * policy.log_std.exp()
+        std, two_var, log_std = self._scale_terms(mean)
         noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_()
         actions = mean + noise * std
-        log_prob = -((actions - mean) ** 2) / (2 * std ** 2) - std.log() - _LOG_SQRT_2PI
+        log_prob = -((actions - mean) ** 2) / two_var - log_std - _LOG_SQRT_2PI
         self._last_mean = mean
         return actions.reshape(self._action_shape), values, log_prob.sum(dim=1)
 

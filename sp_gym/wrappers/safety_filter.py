@@ -35,16 +35,23 @@ from sp_gym.safety.filters import (
 RATES = ("stage", "step")
 
 
+# the statistics counting INTERVENED, INFEASIBLE, FALLBACK are consecutive columns, in the
+# order of their status codes (worst_status takes the largest code with a count > 0)
+assert (STAT_INFEASIBLE, STAT_FALLBACK) == (STAT_INTERVENED + 1, STAT_INTERVENED + 2)
+assert (FilterStatus.SOLVED, FilterStatus.INTERVENED, FilterStatus.INFEASIBLE,
+        FilterStatus.FALLBACK) == (0, 1, 2, 3)
+_STATUS_CODES = np.array([FilterStatus.INTERVENED, FilterStatus.INFEASIBLE,
+                          FilterStatus.FALLBACK], dtype=np.int64)
+
+
 def worst_status(stats: np.ndarray) -> np.ndarray:
     """Worst :class:`FilterStatus` over a step from feedback statistics ``(..., N_STATS)``.
 
     ``fallback`` > ``infeasible`` > ``intervened`` > ``solved``; works on one env's statistics
-    (returns a 0-d array) and on a batch ``(num_envs, N_STATS)``.
+    (returns a 0-d array) and on a batch ``(num_envs, N_STATS)`` (int64 codes).
     """
-    return np.where(stats[..., STAT_FALLBACK] > 0, int(FilterStatus.FALLBACK),
-                    np.where(stats[..., STAT_INFEASIBLE] > 0, int(FilterStatus.INFEASIBLE),
-                             np.where(stats[..., STAT_INTERVENED] > 0,
-                                      int(FilterStatus.INTERVENED), int(FilterStatus.SOLVED))))
+    counted = stats[..., STAT_INTERVENED:STAT_FALLBACK + 1] > 0
+    return np.asarray(np.maximum.reduce(counted * _STATUS_CODES, axis=-1))
 
 
 def step_status(stats: list[float]) -> FilterStatus:
