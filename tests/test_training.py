@@ -754,6 +754,26 @@ def _drive(cb: SafetyStatsCallback, model: Any) -> None:
         assert cb.on_step()
 
 
+def test_safety_stats_callback_reads_the_monitors_episode_counts() -> None:
+    """With the monitor's ``safety/interventions`` and ``safety/episode_steps`` at episode
+    ends, the rate is theirs and the per-step flags are no longer read."""
+    cb, model = _callback(window=100, print_freq=0)
+    end = {"safety/violation": False, "safety/min_margin": 0.2, "safety/interventions": 3,
+           "safety/episode_steps": 4}
+    cb.update_locals({"infos": [dict(end), {}], "dones": np.array([True, False])})
+    assert cb.on_step()
+    # later steps: flags that contradict the counts are ignored
+    cb.update_locals({"infos": [{"filter/intervened": True}, {"filter/intervened": True}],
+                      "dones": np.array([False, False])})
+    assert cb.on_step()
+    cb.update_locals({"infos": [{}, {**end, "safety/interventions": 0}],
+                      "dones": np.array([False, True])})
+    assert cb.on_step()
+    cb.on_rollout_end()
+    assert model.logger.name_to_value["safety/intervention_rate"] == pytest.approx(
+        (3 / 4 + 0 / 4) / 2)
+
+
 def test_safety_stats_callback_window_stats(capsys: pytest.CaptureFixture[str]) -> None:
     cb, model = _callback(window=100, print_freq=4)
     _drive(cb, model)

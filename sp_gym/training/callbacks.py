@@ -26,9 +26,10 @@ class SafetyStatsCallback(BaseCallback):
     """Log episode violation rate, intervention rate and minimum margin (TensorBoard + stdout).
 
     Reads the ``safety/*`` keys that :class:`sp_gym.wrappers.SafetyMonitor` writes at episode end
-    and the per-step ``filter/intervened`` flag, over a window of the last ``window`` episodes;
-    records them to the logger at the end of each rollout (SB3 dumps its logger after one) and
-    prints them every ``print_freq`` calls.
+    (the intervention rate is ``safety/interventions / safety/episode_steps``; an env whose
+    episode ends lack those keys has the per-step ``filter/intervened`` flags counted instead),
+    over a window of the last ``window`` episodes; records them to the logger at the end of
+    each rollout (SB3 dumps its logger after one) and prints them every ``print_freq`` calls.
     """
 
     def __init__(self, window: int = 100, print_freq: int = 5000, verbose: int = 0) -> None:
@@ -40,6 +41,9 @@ class SafetyStatsCallback(BaseCallback):
         self._interventions: deque[float] = deque(maxlen=window)
         self._steps = np.zeros(0)  # per env, sized at the start of training
         self._intervened = np.zeros(0)
+        # whether the episode ends carry the monitor's counts (then nothing is counted per
+        # step: reading every env's info on every step cost ~20 us of a 4-env step)
+        self._episode_counts = False
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
@@ -49,15 +53,21 @@ class SafetyStatsCallback(BaseCallback):
     def _on_step(self) -> bool:
         infos = self.locals.get("infos", [])
         dones = self.locals.get("dones", np.zeros(len(infos), dtype=bool))
-        self._steps += 1
-        self._intervened += [bool(info.get("filter/intervened", False)) for info in infos]
+        if not self._episode_counts:
+            self._steps += 1
+            self._intervened += [bool(info.get("filter/intervened", False)) for info in infos]
         if dones.any():
             for i in np.flatnonzero(dones):
                 info = infos[i]
                 if "safety/violation" in info:
                     self._violations.append(float(info["safety/violation"]))
                     self._margins.append(float(info["safety/min_margin"]))
-                    self._interventions.append(self._intervened[i] / max(self._steps[i], 1))
+                    if "safety/interventions" in info and "safety/episode_steps" in info:
+                        self._episode_counts = True
+                        rate = info["safety/interventions"] / max(info["safety/episode_steps"], 1)
+                    else:
+                        rate = self._intervened[i] / max(self._steps[i], 1)
+                    self._interventions.append(float(rate))
                     self._steps[i] = 0
                     self._intervened[i] = 0
         if self.print_freq and self.n_calls % self.print_freq == 0 and self._violations:
