@@ -141,13 +141,21 @@ def _sb3_class() -> type:
                 is appended as SB3's ``Monitor`` does); needs ``episode_stats``.
             info_keywords: keys of ``info`` at episode end copied into ``episode`` and the csv.
             override_existing: start ``monitor_file`` afresh (``False``: append to it).
+            per_step_info: give every step's ``infos[i]`` all of the step's info keys (the
+                default, as ``DummyVecEnv``). ``False``: only an env whose episode ended in the
+                step gets them (with ``terminal_observation``, ``episode`` and the ``safety/*``
+                keys, the same dict as with ``True``); the others get ``TimeLimit.truncated``
+                alone. SB3's algorithms and ``VecNormalize`` read only those keys, and splitting
+                the batch's info into per-env dicts was the adapter's largest cost (``sp-gym
+                train`` uses ``False``; a callback that reads per-step keys needs ``True``).
         """
 
         def __init__(self, venv: VectorEnv, episode_stats: bool = True,
                      monitor_file: str | None = None,
                      info_keywords: tuple[str, ...] = MONITOR_INFO_KEYS,
-                     override_existing: bool = True) -> None:
+                     override_existing: bool = True, per_step_info: bool = True) -> None:
             self.venv = venv
+            self.per_step_info = bool(per_step_info)
             self._base = _native(venv)
             if monitor_file is not None and not episode_stats:
                 raise InvalidParameterError("SB3VecEnv: monitor_file needs episode_stats=True")
@@ -201,7 +209,13 @@ def _sb3_class() -> type:
             term = np.asarray(term, dtype=bool)
             trunc = np.asarray(trunc, dtype=bool)
             dones = term | trunc
-            infos = split_infos(info, self.num_envs)
+            if self.per_step_info:
+                infos = split_infos(info, self.num_envs)
+            elif dones.any():  # the envs that ended get the step's keys (as per_step_info)
+                every = split_infos(info, self.num_envs)
+                infos = [every[i] if d else {} for i, d in enumerate(dones.tolist())]
+            else:
+                infos = [{} for _ in range(self.num_envs)]
             for i, tl in enumerate((trunc & ~term).tolist()):
                 infos[i]["TimeLimit.truncated"] = tl
             self._ep_ret += rew64
@@ -507,7 +521,8 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
                      violation_penalty: float = 0.0, workers: int = 1,
                      seed: int | Sequence[int | None] | None = None,
                      episode_stats: bool = True, monitor_file: str | None = None,
-                     override_existing: bool = True, **env_kwargs: Any) -> Any:
+                     override_existing: bool = True, per_step_info: bool = True,
+                     **env_kwargs: Any) -> Any:
     """``sp-gym train``'s training stack on one native vector env, as an SB3 ``VecEnv``.
 
     The same wrappers, in the same order, as ``train.py``'s single-env stack
@@ -528,7 +543,8 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
         seed: seeds of a first reset (an integer: env ``i`` gets ``seed + i``; or one per env),
             as ``env.reset(seed=...)`` of each single env before it goes into a
             ``DummyVecEnv``. SB3's ``reset`` continues from there unless :meth:`seed` is called.
-        episode_stats, monitor_file, override_existing: see :class:`SB3VecEnv`.
+        episode_stats, monitor_file, override_existing, per_step_info: see
+            :class:`SB3VecEnv`.
         **env_kwargs: keywords of the env (as ``gym.make``), e.g. ``max_episode_steps``.
     """
     from sp_gym.evaluation import make_vector_env
@@ -548,4 +564,4 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
     if seed is not None:
         venv.reset(seed=seed if isinstance(seed, (int, np.integer)) else list(seed))
     return _sb3_class()(venv, episode_stats=episode_stats, monitor_file=monitor_file,
-                        override_existing=override_existing)
+                        override_existing=override_existing, per_step_info=per_step_info)

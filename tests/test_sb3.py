@@ -58,10 +58,16 @@ def train_hp(n_envs: int = 3, env: str = ARM) -> dict[str, Any]:
 
 
 def build(vec: str, tmp_path: Path, filter: str = "qp", n_envs: int = 3, env: str = ARM,
-          training: bool = True) -> Any:
-    """``train.py``'s training (or evaluation) envs for ``--vec vec``."""
+          training: bool = True, per_step_info: bool = True) -> Any:
+    """``train.py``'s training (or evaluation) envs for ``--vec vec``; the native training env
+    with ``per_step_info`` (``train.py``'s is ``False``: see
+    ``test_train_stack_gives_info_keys_at_episode_ends_only``)."""
     args = train_args(vec, filter, env)
-    return train_script.make_vec_env(args, train_hp(n_envs, env), tmp_path / vec, training)
+    venv = train_script.make_vec_env(args, train_hp(n_envs, env), tmp_path / vec, training)
+    if type(venv).__name__ == "SB3VecEnv":
+        assert venv.per_step_info is False  # train.py's
+        venv.per_step_info = per_step_info
+    return venv
 
 
 def rollout(venv: Any, steps: int, seed: int | None, action_seed: int = 0) -> list[Any]:
@@ -130,6 +136,29 @@ def test_native_matches_dummy_bit_for_bit(filter, seed, tmp_path):
     np.testing.assert_array_equal(dummy.reset(), native.reset())
     dummy.close()
     native.close()
+
+
+def test_train_stack_gives_info_keys_at_episode_ends_only(tmp_path):
+    """``per_step_info=False`` (train.py's): the same transitions; an env whose episode ended
+    gets the same ``infos[i]`` as with ``True``, the others ``TimeLimit.truncated`` alone."""
+    full = rollout(build("native", tmp_path, "qp"), 2 * HORIZON + 7, seed=3)
+    lean = rollout(build("native", tmp_path, "qp", per_step_info=False), 2 * HORIZON + 7,
+                   seed=3)
+    ends = 0
+    for (oa, ra, da, ia), (ob, rb, db, ib) in zip(full[1:], lean[1:], strict=True):
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(da, db)
+        for x, y, d in zip(ia, ib, da, strict=True):
+            if d:
+                ends += 1
+                assert x.keys() == y.keys() and "safety/violation" in y and "episode" in y
+                x["episode"].pop("t"), y["episode"].pop("t")  # (wall clock)
+                for key in x:
+                    np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+            else:
+                assert y == {"TimeLimit.truncated": False} and len(x) > 10
+    assert ends == 2 * 3
 
 
 def test_native_matches_dummy_under_vecnormalize(tmp_path):

@@ -223,7 +223,9 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
             violation_penalty=penalty["violation"],
             seed=[args.seed + 1000 * r for r in range(n_envs)],
             monitor_file=str(out / "monitor" / "native"),
-            override_existing=not args.resume, **kwargs)
+            # (nothing in training reads per-step info keys: SB3, VecNormalize and
+            # SafetyStatsCallback read those of episode ends)
+            override_existing=not args.resume, per_step_info=False, **kwargs)
 
     def factory(rank: int) -> Any:
         def _make() -> Any:
