@@ -17,7 +17,9 @@ SB3's own ``collect_rollouts``. The model is a ``PPO`` in every other respect: `
 the same zip, which ``PPO.load`` reads (the zip does not record the algorithm's class).
 
 The rollout loop itself is stable-baselines3's (``OnPolicyAlgorithm.collect_rollouts`` of SB3
-2.9, MIT licence), with the policy call replaced.
+2.9, MIT licence), with the policy call replaced, ``np.clip`` of the actions as its two ufuncs
+and the rollout buffer's entries written without ``RolloutBuffer.add``'s intermediate copies
+(the same values).
 """
 
 from __future__ import annotations
@@ -175,6 +177,26 @@ class RolloutStep:
                 self._last_mean, self.policy.log_std)
 
 
+def _add(buffer: RolloutBuffer, obs: Any, action: np.ndarray, reward: np.ndarray,
+         episode_start: Any, value: th.Tensor, log_prob: th.Tensor) -> None:
+    """``buffer.add(...)``: for SB3's own ``RolloutBuffer`` the same entries written without
+    its intermediate copies (``np.array`` of each argument, ``clone`` of the tensors: the
+    assignments copy anyway); any other buffer class through its own ``add``."""
+    if type(buffer) is not RolloutBuffer or not isinstance(obs, np.ndarray):
+        buffer.add(obs, action, reward, episode_start, value, log_prob)
+        return
+    pos = buffer.pos
+    buffer.observations[pos] = obs
+    buffer.actions[pos] = action.reshape((buffer.n_envs, buffer.action_dim))
+    buffer.rewards[pos] = reward
+    buffer.episode_starts[pos] = episode_start
+    buffer.values[pos] = value.cpu().numpy().flatten()
+    buffer.log_probs[pos] = log_prob.cpu().numpy()
+    buffer.pos += 1
+    if buffer.pos == buffer.buffer_size:
+        buffer.full = True
+
+
 class LeanPPO(PPO):
     """SB3's ``PPO``, with its rollouts' policy calls through :func:`rollout_step`: the same
     run bit for bit, faster per env step (see the module docstring). A drop-in for ``PPO``
@@ -203,8 +225,9 @@ class LeanPPO(PPO):
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 actions, values, log_probs = step(obs_tensor)  # type: ignore[arg-type]
             actions = actions.cpu().numpy()
-            # clip: the Gaussian is unbounded
-            clipped_actions = np.clip(actions, low, high)
+            # np.clip (the Gaussian is unbounded) as its two ufuncs: the same values, NaN
+            # included, without np.clip's Python-level dispatch
+            clipped_actions = np.minimum(np.maximum(actions, low), high)
             new_obs, rewards, dones, infos = env.step(clipped_actions)
             self.num_timesteps += env.num_envs
             # callbacks see the loop's variables under SB3's names
@@ -224,9 +247,8 @@ class LeanPPO(PPO):
                         terminal_value = self.policy.predict_values(
                             terminal_obs)[0]  # type: ignore[arg-type]
                     rewards[idx] += self.gamma * terminal_value
-            rollout_buffer.add(self._last_obs, actions, rewards,  # type: ignore[arg-type]
-                               self._last_episode_starts, values,  # type: ignore[arg-type]
-                               log_probs)
+            _add(rollout_buffer, self._last_obs, actions, rewards, self._last_episode_starts,
+                 values, log_probs)
             self._last_obs = new_obs  # type: ignore[assignment]
             self._last_episode_starts = dones
         with th.no_grad():  # the value of the last step

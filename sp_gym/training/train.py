@@ -581,7 +581,7 @@ def run(argv: Sequence[str] | None = None) -> int:
     model.save(str(out / "model.zip"))
     if hp.get("normalize"):
         venv.save(str(out / "vecnormalize.pkl"))
-    config["train_seconds"] = round(time.time() - t0, 1)
+    config["train_seconds"] = round(time.time() - t0, 3)
     config["num_timesteps"] = int(model.num_timesteps)
     write_json(out / "config.json", config)
     print(f"saved {out / 'model.zip'} after {model.num_timesteps} steps "
