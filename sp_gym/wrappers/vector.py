@@ -138,19 +138,28 @@ class VectorSafetyMonitor(VectorWrapper):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rew, term, trunc, info = self.env.step(actions)
         resetting = self._resetting  # these envs were reset in this call (NEXT_STEP)
+        margin = info["min_margin"]
         if resetting.any():
             self._reset_stats(resetting)  # info holds the reset states' margins for these
-            self._start_margin(resetting, info["min_margin"], info["min_margin_constraint"])
-        live = ~resetting
-        self._steps += live
-        self._viol += live & (info["cost"] > 0)
-        if "filter/intervened" in info:
-            self._interv += live & info["filter/intervened"]
-        better = live & (info["min_margin"] < self._min_margin)
-        self._min_margin[better] = info["min_margin"][better]
-        self._min_idx[better] = info["min_margin_constraint"][better]
-        h = np.where(live, info["h"], np.inf)
-        v = np.where(live, info["V"], np.inf)
+            self._start_margin(resetting, margin, info["min_margin_constraint"])
+            live = ~resetting
+            self._steps += live
+            self._viol += live & (info["cost"] > 0)
+            if "filter/intervened" in info:
+                self._interv += live & info["filter/intervened"]
+            better = live & (margin < self._min_margin)
+            h = np.where(live, info["h"], np.inf)
+            v = np.where(live, info["V"], np.inf)
+        else:  # every env live (always under SAME_STEP): the same numbers, fewer operations
+            self._steps += 1
+            self._viol += info["cost"] > 0
+            if "filter/intervened" in info:
+                self._interv += info["filter/intervened"]
+            better = margin < self._min_margin
+            h, v = info["h"], info["V"]
+        if better.any():
+            self._min_margin[better] = margin[better]
+            self._min_idx[better] = info["min_margin_constraint"][better]
         self._min_h = np.fmin(self._min_h, h)  # fmin skips NaN (non-finite steps), as the
         self._min_v = np.fmin(self._min_v, v)  # single monitor's comparisons do
         done = term | trunc
@@ -207,10 +216,12 @@ class VectorSafetyPenalty(VectorWrapper):
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         obs, rew, term, trunc, info = self.env.step(actions)
         n = self.env.unwrapped.num_envs
+        # (0 + a) + b with a, b each the penalty or 0.0, as the single wrapper adds them;
+        # flag * penalty is exactly the penalty or 0.0 (finite penalties)
         penalty = np.zeros(n)
         if "filter/intervened" in info:
-            penalty += np.where(info["filter/intervened"], self.intervention, 0.0)
-        penalty += np.where(info["cost"] > 0.0, self.violation, 0.0)
+            penalty += info["filter/intervened"] * self.intervention
+        penalty += (info["cost"] > 0.0) * self.violation
         if "penalty" in info:
             raise KeyError("VectorSafetyPenalty: info already has key 'penalty'")
         info["penalty"] = penalty
