@@ -516,8 +516,8 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter: str = "qp",
-                     rescale: bool = True, intervention_penalty: float = 0.0,
+def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | Sequence[float] | None = None,
+                     filter: str = "qp", rescale: bool = True, intervention_penalty: float = 0.0,
                      violation_penalty: float = 0.0, workers: int = 1,
                      seed: int | Sequence[int | None] | None = None,
                      episode_stats: bool = True, monitor_file: str | None = None,
@@ -533,8 +533,8 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
 
     Args:
         env_id: a registered sp_gym id. n_envs: number of envs.
-        eps: one ``eps`` for every env (``None``: the env's default). Drawing ``eps`` per
-            episode (``RandomEps``) is not available on the native env.
+        eps: one ``eps`` for every env, or one per env (``None``: the env's default).
+            Drawing ``eps`` per episode (``RandomEps``) is not available on the native env.
         filter: ``"none"`` or a CBF filter method (``"qp"``, ``"half_sontag"``, ``"softplus"``).
         rescale: rescale actions to ``[-1, 1]``.
         intervention_penalty, violation_penalty: :class:`~sp_gym.wrappers.VectorSafetyPenalty`
@@ -555,7 +555,16 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | None = None, filter:
     if "autoreset_mode" in env_kwargs:
         raise InvalidParameterError("make_sb3_vec_env sets autoreset_mode='same_step' itself; "
                                     "do not pass it")
-    venv = make_vector_env(env_id, None if eps is None else [float(eps)] * int(n_envs), filter,
+    per_env: list[float] | None = None
+    if eps is not None:
+        per_env = [float(e) for e in np.broadcast_to(np.asarray(eps, dtype=np.float64),
+                                                     (int(n_envs),))] \
+            if np.ndim(eps) == 0 or len(eps) == n_envs else None  # type: ignore[arg-type]
+        if per_env is None:
+            raise InvalidParameterError(
+                f"make_sb3_vec_env: {np.size(eps)} eps values for n_envs={n_envs}; pass one "
+                "eps or one per env")
+    venv = make_vector_env(env_id, per_env, filter,
                            rescale, num_envs=int(n_envs), workers=workers,
                            autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
     if intervention_penalty or violation_penalty:

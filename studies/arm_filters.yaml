@@ -7,5 +7,8 @@
 env: sp_gym/ArmMotor-v0
 algo: ppo
 seeds: [0, 1, 2, 3, 4]
-train: {eps: 0.005, filter: [qp, half_sontag, none], timesteps: 400000}
+# Every trial trains at exactly its train eps: the recipe's spread of the training envs' eps
+# (train_eps_factors, added after this study's shipped run) is switched off
+train: {eps: 0.005, filter: [qp, half_sontag, none], timesteps: 400000,
+        hyperparams: {train_eps_factors: null}}
 eval: {eps_grid: "0.001:0.1:12", episodes: 50, filter: [qp, none]}

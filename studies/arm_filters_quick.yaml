@@ -12,4 +12,5 @@ train:
   checkpoint_freq: 10000
   eval_freq: 25000
   eval_episodes: 2
+  hyperparams: {train_eps_factors: null}  # train at exactly train.eps (as arm_filters.yaml)
 eval: {eps_grid: "0.001:0.1:6", episodes: 10, filter: [qp, none]}

@@ -138,6 +138,35 @@ def test_native_matches_dummy_bit_for_bit(filter, seed, tmp_path):
     native.close()
 
 
+@pytest.mark.parametrize("vec", ["native", "dummy"])
+def test_train_eps_factors_spread_the_training_envs(vec, tmp_path):
+    """``train_eps_factors: [lo, hi]``: env ``i`` trains at its own eps, log-spaced from
+    ``lo * --eps`` to ``hi * --eps``; the evaluation env stays at ``--eps``."""
+    args = train_args(vec)
+    hp = {**train_hp(3), "train_eps_factors": [0.4, 4.0]}
+    venv = train_script.make_vec_env(args, hp, tmp_path / vec, True)
+    want = [0.002, 0.002 * 10 ** 0.5, 0.02]
+    np.testing.assert_allclose(np.ravel(venv.get_attr("eps")), want, rtol=1e-12)
+    assert train_script.train_eps(args, hp) == pytest.approx(want, rel=1e-12)
+    evaluation = train_script.make_vec_env(args, hp, tmp_path / vec, False)
+    assert np.ravel(evaluation.get_attr("eps")).tolist() == [0.005]
+    venv.close()
+    evaluation.close()
+
+
+def test_train_eps_factors_checked_and_off_under_eps_dist():
+    args = train_args("dummy")
+    for bad in ([0.4], [4.0, 0.4], [0.0, 1.0], ["a", 1.0], 3.0, [1.0, float("inf")]):
+        with pytest.raises(InvalidParameterError, match="train_eps_factors"):
+            train_script.train_eps(args, {"n_envs": 2, "train_eps_factors": bad})
+    assert train_script.train_eps(args, {"n_envs": 2}) is None
+    args.eps_dist = "loguniform:0.001:0.03"
+    assert train_script.train_eps(args, {"n_envs": 2, "train_eps_factors": [0.4, 4.0]}) is None
+    args.eps_dist, args.eps = None, 0.0  # the reduced model
+    assert train_script.train_eps(args, {"n_envs": 2, "train_eps_factors": [0.4, 4.0]}) == [
+        0.0, 0.0]
+
+
 def test_train_stack_gives_info_keys_at_episode_ends_only(tmp_path):
     """``per_step_info=False`` (train.py's): the same transitions; an env whose episode ended
     gets the same ``infos[i]`` as with ``True``, the others ``TimeLimit.truncated`` alone."""

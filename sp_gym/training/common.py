@@ -22,7 +22,8 @@ ALGOS = ("ppo", "sac", "td3")
 HYPERPARAMS = Path(__file__).with_name("hyperparams")
 #: yaml keys read by the scripts; everything else goes to the SB3 algorithm's constructor.
 NON_ALGO_KEYS = ("n_envs", "normalize", "policy", "action_noise_std", "env_kwargs",
-                 "train_env_kwargs", "intervention_penalty", "violation_penalty", "eval_freq")
+                 "train_env_kwargs", "train_eps_factors", "intervention_penalty",
+                 "violation_penalty", "eval_freq")
 
 
 class MissingRunFileError(SPGymError, FileNotFoundError):

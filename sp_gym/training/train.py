@@ -46,6 +46,8 @@ envs in a ``DummyVecEnv``.
 Per-env yaml keys beyond SB3's own: ``n_envs``, ``normalize`` (VecNormalize), ``env_kwargs``
 (keywords for ``gym.make``), ``train_env_kwargs`` (the same, for the training envs only: not
 the periodic evaluation nor ``evaluate.py``, e.g. a wider start distribution),
+``train_eps_factors: [lo, hi]`` (the training envs' ``eps`` log-spaced from ``lo`` to ``hi``
+times ``--eps``, one per env; the evaluation stays at ``--eps``; see :func:`train_eps`),
 ``intervention_penalty`` and ``violation_penalty``
 (:class:`sp_gym.wrappers.SafetyPenalty`, training reward only: SB3's Monitor, hence
 ``rollout/ep_rew_mean``, sees the shaped reward; ``evaluate.py`` reports the task reward),
@@ -68,6 +70,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -101,7 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="sp_gym/ArmMotor-v0")
     p.add_argument("--algo", default="ppo", choices=ALGOS)
-    p.add_argument("--eps", type=float, default=0.005, help="timescale parameter (fixed)")
+    p.add_argument("--eps", type=float, default=0.005,
+                   help="timescale parameter of the evaluation and of the training envs (these "
+                        "log-spaced around it where the yaml has train_eps_factors)")
     p.add_argument("--eps-dist", default=None,
                    help="draw eps per episode, e.g. loguniform:1e-3:3e-2 (overrides --eps)")
     p.add_argument("--filter", default="qp", choices=FILTERS)
@@ -197,6 +202,30 @@ def resolve_vec(args: argparse.Namespace) -> str:
 EVAL_SEED_OFFSET = 500_000
 
 
+def train_eps(args: argparse.Namespace, hp: dict[str, Any]) -> list[float] | None:
+    """The training envs' ``eps`` under the yaml's ``train_eps_factors: [lo, hi]``: log-spaced
+    from ``lo * --eps`` to ``hi * --eps`` over the ``n_envs`` envs (env ``i`` keeps its
+    value; one env: ``lo * --eps``). ``None`` without the key, and with ``--eps-dist`` (which
+    draws the training ``eps`` itself). The periodic evaluation and ``evaluate.py`` stay at
+    ``--eps``."""
+    factors = hp.get("train_eps_factors")
+    if factors is None or args.eps_dist:
+        return None
+    try:
+        lo, hi = (float(f) for f in factors)
+    except (TypeError, ValueError):
+        raise InvalidParameterError(
+            f"train_eps_factors must be two numbers [lo, hi] (e.g. [0.4, 4.0]), got "
+            f"{factors!r}") from None
+    if not (0.0 < lo <= hi < math.inf):
+        raise InvalidParameterError(
+            f"train_eps_factors needs 0 < lo <= hi (finite), got [{lo}, {hi}]")
+    n = int(hp.get("n_envs", 1))
+    if args.eps == 0.0:  # the reduced model: a spread of zero is zero
+        return [0.0] * n
+    return [float(e) for e in np.geomspace(lo * args.eps, hi * args.eps, n)]
+
+
 def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
                  training: bool = True) -> Any:
     """The training envs (``n_envs`` of them, Monitor logs in ``out/monitor``): a native vector
@@ -212,13 +241,15 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
     penalty = {"intervention": float(hp.get("intervention_penalty", 0.0)) if filtered else 0.0,
                "violation": float(hp.get("violation_penalty", 0.0))}
     n_envs = int(hp.get("n_envs", 1)) if training else 1
+    spread = train_eps(args, hp) if training else None
     if training and resolve_vec(args) == "native":
         from sp_gym.sb3 import make_sb3_vec_env
 
         kwargs = {**env_kwargs(hp), **env_kwargs(hp, "train_env_kwargs")}
         (out / "monitor").mkdir(parents=True, exist_ok=True)
         return make_sb3_vec_env(
-            args.env, n_envs, eps=None if args.eps_dist else args.eps, filter=args.filter,
+            args.env, n_envs, eps=None if args.eps_dist else (spread or args.eps),
+            filter=args.filter,
             rescale=True, intervention_penalty=penalty["intervention"],
             violation_penalty=penalty["violation"],
             seed=[args.seed + 1000 * r for r in range(n_envs)],
@@ -230,8 +261,9 @@ def make_vec_env(args: argparse.Namespace, hp: dict[str, Any], out: Path,
     def factory(rank: int) -> Any:
         def _make() -> Any:
             kwargs = {**env_kwargs(hp), **(env_kwargs(hp, "train_env_kwargs") if training else {})}
-            env = make_env(args.env, None if args.eps_dist else args.eps, args.filter,
-                           rescale=True, eps_dist=args.eps_dist, **kwargs)
+            eps = None if args.eps_dist else (args.eps if spread is None else spread[rank])
+            env = make_env(args.env, eps, args.filter, rescale=True, eps_dist=args.eps_dist,
+                           **kwargs)
             if any(penalty.values()):
                 env = SafetyPenalty(env, **penalty)
             # on --resume, append to the episode logs instead of truncating them
@@ -408,6 +440,7 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
         except Exception as exc:  # noqa: BLE001 (any error of the expression is the yaml's)
             raise InvalidParameterError(
                 f"policy_kwargs: cannot evaluate {hp['policy_kwargs']!r}: {exc}") from None
+    train_eps(args, hp)  # a bad train_eps_factors fails here
     vec = resolve_vec(args)
     # the envs the run will build (bad env_kwargs, eps, filter fail here, not mid-setup);
     # without gymnasium's RescaleAction warning about its float64 [-1, 1] bounds, which would
@@ -536,7 +569,8 @@ def run(argv: Sequence[str] | None = None) -> int:
     # "vec": the vector env the run used (args.vec is None when --vec was not given)
     config: dict[str, Any] = {"args": vars(args), "vec": resolve_vec(args), "hyperparams": hp,
               "argv": list(argv) if argv is not None else sys.argv[1:],
-              "eval_worker": eval_worker, "eval_worker_reason": eval_worker_why}
+              "eval_worker": eval_worker, "eval_worker_reason": eval_worker_why,
+              "train_eps": train_eps(args, hp)}
     venv = make_vec_env(args, hp, out)
     if hp.get("normalize"):
         stats = None if ckpt is None else ckpt.with_name(

@@ -4,10 +4,10 @@ sp_gym/ArmMotor-v0:
   # 0.1 rad start noise (docs/training/seeds.csv; every candidate tried is listed in
   # benchmarks/results.md, 2026-12-17). 400k steps (sp-gym train's default --timesteps).
   # Runs are the same bit for bit on one machine, not across CPUs (torch's and numpy's kernels
-  # differ in the last bits): on an AMD EPYC host seed 4's kept policy violates in 4/50
-  # episodes (docs/training/seeds_amd_epyc.csv). There, intervention_penalty 2.0 fixed seed 4
-  # and lost seed 3; adding ent_coef 0.005, seed 4 violated in 2/50; adding violation_penalty
-  # 300 too, seeds 1 and 4 did not learn (benchmarks/results.md, 2026-12-18, night)
+  # differ in the last bits). Without train_eps_factors (below) seed 4's kept policy violated
+  # in 4/50 episodes on an AMD EPYC host; intervention_penalty 2.0 fixed seed 4 and lost seed
+  # 3; adding ent_coef 0.005, seed 4 violated in 2/50; adding violation_penalty 300 too, seeds
+  # 1 and 4 did not learn (benchmarks/results.md, 2026-12-18, night)
   # 16 envs in one native vector env (--vec native): ~1900 steps/s alone on one core, where the
   # earlier 4 envs needed 1M steps (~20 min) for 3 of 4 seeds
   n_envs: 16
@@ -39,6 +39,17 @@ sp_gym/ArmMotor-v0:
   # (wide enough that the 50 evaluation episodes differ; 0.01 made them all alike)
   env_kwargs:
     init_noise: 0.1
+  # each of the 16 training envs at its own eps, log-spaced from 0.4x to 4x --eps (0.002 to
+  # 0.02 at the default 0.005; the evaluation stays at --eps): with every env at 0.005, seeds
+  # 4 and 6 on the EPYC host kept policies that lean on the filter (intervention rates 0.78
+  # and 0.99), and seed 4's violated in 4/50 episodes, the full model's current lag carrying
+  # it across the boundary the reduced-order filter holds; envs with a larger lag penalise
+  # leaning there. With the spread, seeds 0-4 and 6-8 there learn a safe swing-up
+  # (intervention rates 0.11-0.21), seed 5 parks short of the target, seed 9's kept policy
+  # violates (8 of 10, as without the spread, but seeds 0-4 all safe), and seed 0's policy is
+  # safe at every eps from 0.001 to 0.035, where without the spread it violated at 0.01 and
+  # 0.02 (benchmarks/results.md, 2026-12-24)
+  train_eps_factors: [0.4, 4.0]
   # the training envs only (the task and its evaluation keep the keywords above):
   train_env_kwargs:
     # half of the episodes start anywhere in the safe swing, the other half near hanging:

@@ -11,6 +11,8 @@ sp_gym/ArmMotor-v0:
   # the start mixture and the training target bonus of the recipe (see hyperparams/ppo.yaml).
   # rl-zoo3's own evaluation env gets them too, unless --eval-env-kwargs replaces them; for
   # the task's (as sp-gym train evaluates), pass --eval-env-kwargs eps:0.005 init_noise:0.1
+  # (sp-gym train's train_eps_factors, one eps per training env, has no rl-zoo3 counterpart:
+  # rl-zoo3 builds every env with the same env_kwargs, so this file trains all at 0.005)
   env_kwargs:
     eps: 0.005
     init_noise: 0.1
