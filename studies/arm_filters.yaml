@@ -2,7 +2,7 @@
 # eps, across seeds and filters, and against training without the filter?
 #   sp-gym study run studies/arm_filters.yaml --out docs/studies/arm_filters
 # 15 trials of 400k steps, the PPO recipe's length (it learns a safe swing-up on seeds 0-4 in
-# 400k steps, docs/training/seeds.csv): 52 min 26 s with --max-concurrent 2 on a 2-core machine
+# 400k steps, docs/training/previous_recipe/seeds.csv): 52 min 26 s with --max-concurrent 2 on a 2-core machine
 # (5.6-7.7 min a trial; docs/studies/arm_filters/ holds the results, docs/studies/ a reduced run).
 env: sp_gym/ArmMotor-v0
 algo: ppo

@@ -60,7 +60,9 @@ The shipped PPO recipe for ``sp_gym/ArmMotor-v0`` trains on a mixture of start d
 (``train_env_kwargs: wide_start_prob``, see :class:`sp_gym.envs.ArmMotorEnv`): half of the
 training episodes start near hanging, as the task does, the other half anywhere in the safe
 part of the swing, which shows the learner the target; the training envs also pay a 5x target
-bonus (``train_env_kwargs: target_bonus``), so that policies do not park short of the target.
+bonus (``train_env_kwargs: target_bonus``), so that policies do not park short of the target,
+and each training env runs at its own ``eps`` from 0.4x to 4x ``--eps`` (``train_eps_factors``),
+so that leaning on the filter, which the motors' lag turns into violations, costs in training.
 The periodic evaluation (and ``evaluate.py``) use the task's env, ``env_kwargs`` alone (the
 hanging start with ``init_noise`` 0.1 rad, the task's bonus); ``eval_freq: 25000`` keeps the
 best of its policies. Per-seed results: ``docs/training/seeds.csv``.

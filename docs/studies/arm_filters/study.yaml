@@ -2,7 +2,7 @@
 # eps, across seeds and filters, and against training without the filter?
 #   sp-gym study run studies/arm_filters.yaml --out docs/studies/arm_filters
 # 15 trials of 400k steps, the PPO recipe's length (it learns a safe swing-up on seeds 0-4 in
-# 400k steps, docs/training/seeds.csv): 5-7 min each on one core, so about 45 min with
+# 400k steps, docs/training/previous_recipe/seeds.csv): 5-7 min each on one core, so about 45 min with
 # --max-concurrent 2 on a 2-core machine (docs/studies/ also holds a reduced run).
 env: sp_gym/ArmMotor-v0
 algo: ppo
