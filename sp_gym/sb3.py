@@ -404,27 +404,22 @@ def _lean_vec_normalize_class() -> type:
             self.old_obs = obs
             self.old_reward = rewards
             compiled = self._compiled_step(obs, rewards, dones)
-            if compiled is not None:
+            if compiled is not None:  # (it also zeroes the returns of the envs that ended)
                 obs, rewards = compiled
-                if dones.any():
-                    for idx in np.flatnonzero(dones).tolist():
-                        if "terminal_observation" in infos[idx]:
-                            infos[idx]["terminal_observation"] = self._normalize_array(
-                                infos[idx]["terminal_observation"])
-                return obs, rewards, dones, infos
-            if self.training and self.norm_obs:
-                update(self.obs_rms, obs)  # type: ignore[arg-type]
-            obs = self._normalize_array(obs)
-            if self.training:
-                self.returns = self.returns * self.gamma + rewards
-                update(self.ret_rms, self.returns)
-            rewards = self.normalize_reward(rewards)
+            else:
+                if self.training and self.norm_obs:
+                    update(self.obs_rms, obs)  # type: ignore[arg-type]
+                obs = self._normalize_array(obs)
+                if self.training:
+                    self.returns = self.returns * self.gamma + rewards
+                    update(self.ret_rms, self.returns)
+                rewards = self.normalize_reward(rewards)
+                self.returns[dones] = 0
             if dones.any():
                 for idx in np.flatnonzero(dones).tolist():
                     if "terminal_observation" in infos[idx]:
                         infos[idx]["terminal_observation"] = self._normalize_array(
                             infos[idx]["terminal_observation"])
-            self.returns[dones] = 0
             return obs, rewards, dones, infos
 
         def _compiled_step(self, obs: Any, rewards: Any,
@@ -557,13 +552,14 @@ def make_sb3_vec_env(env_id: str, n_envs: int, eps: float | Sequence[float] | No
                                     "do not pass it")
     per_env: list[float] | None = None
     if eps is not None:
-        per_env = [float(e) for e in np.broadcast_to(np.asarray(eps, dtype=np.float64),
-                                                     (int(n_envs),))] \
-            if np.ndim(eps) == 0 or len(eps) == n_envs else None  # type: ignore[arg-type]
-        if per_env is None:
+        values = np.asarray(eps, dtype=np.float64)
+        if values.ndim == 0:
+            values = np.full(int(n_envs), float(values))
+        if values.shape != (n_envs,):
             raise InvalidParameterError(
-                f"make_sb3_vec_env: {np.size(eps)} eps values for n_envs={n_envs}; pass one "
+                f"make_sb3_vec_env: {values.size} eps values for n_envs={n_envs}; pass one "
                 "eps or one per env")
+        per_env = values.tolist()
     venv = make_vector_env(env_id, per_env, filter,
                            rescale, num_envs=int(n_envs), workers=workers,
                            autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)

@@ -387,6 +387,11 @@ def test_bad_arguments():
         make_sb3_vec_env(TOY, 1, autoreset_mode="next_step")
     with pytest.raises(InvalidParameterError, match="workers"):
         make_sb3_vec_env(TOY, 1, workers=2)
+    with pytest.raises(InvalidParameterError, match="3 eps values for n_envs=2"):
+        make_sb3_vec_env(TOY, 2, eps=[0.1, 0.2, 0.3])
+    venv = make_sb3_vec_env(TOY, 2, eps=[0.1, 0.2])  # one per env
+    assert np.ravel(venv.get_attr("eps")).tolist() == [0.1, 0.2]
+    venv.close()
 
 
 # -- train.py --vec -----------------------------------------------------------------------------
