@@ -5,7 +5,7 @@ observations that call is mostly per-call overhead, not arithmetic: ``ActorCriti
 goes through eight ``nn.Module`` calls, builds a ``torch.distributions.Normal`` (validating its
 arguments), samples from it and validates the sample again for ``log_prob``. ``sp-gym train``'s
 rollouts step the compiled batch, so at 4 envs this call was as expensive as the env step itself
-(about 370 of 1600 us per vector step here, ``benchmarks/lean_ppo.py``).
+(about 400 of 1640 us per vector step here, ``benchmarks/results.md``, 2026-12-24).
 
 :class:`LeanPPO` is SB3's ``PPO`` with :meth:`LeanPPO.collect_rollouts` computing that call with
 the same tensor operations, in the same order, on the same parameters and with the same draws
@@ -63,7 +63,8 @@ Layer = tuple[Any, ...]
 
 def _plain_layers(net: th.nn.Module) -> list[Layer] | None:
     """``net`` (an ``nn.Sequential``) as ``("linear", module)`` / ``("act", fn)`` steps, or
-    ``None`` if a layer is anything else or an activation has non-default arguments."""
+    ``None`` if a layer is anything else or an activation has non-default arguments (hooks:
+    :func:`rollout_step` refuses any module of the policy that has one)."""
     if type(net) is not th.nn.Sequential:
         return None
     layers: list[Layer] = []
@@ -73,8 +74,6 @@ def _plain_layers(net: th.nn.Module) -> list[Layer] | None:
         elif type(layer) in _ACTIVATIONS and _default_activation(layer):
             layers.append(("act", _ACTIVATIONS[type(layer)]))
         else:
-            return None
-        if layer._forward_hooks or layer._forward_pre_hooks:  # hooks would be skipped
             return None
     return layers
 
