@@ -138,8 +138,35 @@ def test_rollout_step_equals_the_policy_call() -> None:
         want = model.policy(obs)
         th.manual_seed(5)
         got = step(obs)
+    assert isinstance(got[0], np.ndarray) and got[0].dtype == np.float32
+    got = (th.from_numpy(got[0]), got[1], got[2])
     for w, g in zip(want, got):
         assert w.shape == g.shape and th.equal(w, g)
+
+
+@pytest.mark.parametrize("n_actions", [1, 2, 3, 7])
+def test_rollout_step_equals_the_policy_call_for_any_action_dim(n_actions: int) -> None:
+    # one and two action dimensions sum log_prob in numpy, more in torch
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    th.manual_seed(n_actions)
+    policy = ActorCriticPolicy(spaces.Box(-np.inf, np.inf, (5,), np.float32),
+                               spaces.Box(-1.0, 1.0, (n_actions,), np.float32),
+                               lambda _: 3e-4, net_arch=[16, 16], log_std_init=-0.3)
+    step = rollout_step(policy)
+    assert step is not None
+    obs = th.as_tensor(np.random.default_rng(n_actions).normal(size=(9, 5)).astype(np.float32))
+    policy.set_training_mode(False)
+    for seed in range(3):
+        with th.no_grad():
+            th.manual_seed(seed)
+            want = policy(obs)
+            th.manual_seed(seed)
+            got = step(obs)
+        assert isinstance(got[0], np.ndarray)
+        np.testing.assert_array_equal(want[0].numpy(), got[0])
+        assert th.equal(want[1], got[1]) and th.equal(want[2], got[2])
 
 
 def test_zip_is_a_ppo_zip(tmp_path: Path) -> None:

@@ -104,7 +104,7 @@ def rollout_step(policy: Any) -> RolloutStep | None:
     It applies to an ``ActorCriticPolicy`` (SB3's own class, e.g. PPO's ``MlpPolicy``) with a
     diagonal Gaussian (Box actions, no gSDE, no squashing), Box observations (not images) through
     ``FlattenExtractor``, an ``MlpExtractor`` of ``Linear`` layers and plain activations and
-    ``Linear`` action and value heads, none of them with hooks. It computes::
+    ``Linear`` action and value heads, none of them with hooks, on the CPU. It computes::
 
         features = obs.float().flatten(1)
         latent_pi, latent_vf = policy_net(features), value_net(features)
@@ -114,9 +114,11 @@ def rollout_step(policy: Any) -> RolloutStep | None:
         log_prob = (-(actions - mean)**2 / (2 * std**2) - std.log() - log(sqrt(2 pi))).sum(1)
 
     with the operations, their order and the generator draw of SB3 and torch (SB3 2.9,
-    torch 2.x), so the results are the same bits. Call it under ``torch.no_grad()``.
+    torch 2.x), so the results are the same bits (the actions as a numpy array, see
+    :class:`RolloutStep`). Call it under ``torch.no_grad()``.
     """
     ok = (type(policy) is ActorCriticPolicy
+          and policy.device.type == "cpu"  # (the Gaussian's arithmetic runs in numpy)
           and type(policy.action_dist) is DiagGaussianDistribution
           and not policy.use_sde and not policy.squash_output
           and isinstance(policy.observation_space, spaces.Box)
@@ -138,35 +140,55 @@ def rollout_step(policy: Any) -> RolloutStep | None:
 
 class RolloutStep:
     """The policy call of :func:`rollout_step` (build it with that function, once per rollout:
-    it keeps the Gaussian's scale terms of the policy's ``log_std`` at that time)."""
+    it keeps the Gaussian's scale terms of the policy's ``log_std`` at that time).
+
+    The networks run in torch (their matrix products and activations are torch's kernels);
+    the Gaussian's sampling arithmetic and ``log_prob`` after them run in numpy on the same
+    float32 values: each is an elementwise IEEE operation (``+``, ``-``, ``*``, ``/``, the
+    square as ``x * x`` in both libraries, the constant rounded to float32 in both), so the
+    results are the same bits, without a torch dispatch per operation (about 60 us of a
+    4-observation call). ``log_prob``'s sum over action dimensions is numpy's for up to two
+    dimensions (one addition) and torch's beyond, where the two libraries' summation orders
+    may differ.
+    """
 
     def __init__(self, policy: ActorCriticPolicy, pi: list[Layer], vf: list[Layer]) -> None:
         self.policy, self._pi, self._vf = policy, pi, vf
         self._action_shape = (-1, *policy.action_space.shape)  # type: ignore[misc]
         self._last_mean: th.Tensor | None = None
         # the Gaussian's scale terms, which depend only on log_std (fixed during a rollout)
-        # and the batch shape: the same tensors SB3 recomputes at every call
-        self._scale: tuple[th.Tensor, th.Tensor, th.Tensor] | None = None
+        # and the batch shape: the same values SB3 recomputes at every call
+        self._scale: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def _scale_terms(self, mean: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """``(std, 2 * std**2, std.log())`` for a batch shaped like ``mean``."""
+    def _scale_terms(self, mean: th.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(std, 2 * std**2, std.log())`` for a batch shaped like ``mean`` (computed by
+        torch, as ``Normal`` does, and kept as float32 arrays)."""
         if self._scale is None or self._scale[0].shape != mean.shape:
             std = th.ones_like(mean) * self.policy.log_std.exp()
-            self._scale = (std, 2 * std ** 2, std.log())
+            self._scale = (std.numpy(), (2 * std ** 2).numpy(), std.log().numpy())
         return self._scale
 
-    def __call__(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    def __call__(self, obs: th.Tensor) -> tuple[np.ndarray, th.Tensor, th.Tensor]:
+        """``(actions, values, log_prob)`` of ``policy(obs)``: the actions as a numpy array
+        (what SB3's loop makes of them at once), the others as tensors."""
         policy = self.policy
         features = obs.float().flatten(1)  # preprocess_obs (Box) + FlattenExtractor
         latent_pi, latent_vf = _run(self._pi, features), _run(self._vf, features)
         values = F.linear(latent_vf, policy.value_net.weight, policy.value_net.bias)
-        mean = F.linear(latent_pi, policy.action_net.weight, policy.action_net.bias)
-        std, two_var, log_std = self._scale_terms(mean)
-        noise = th.empty(mean.shape, dtype=mean.dtype, device=mean.device).normal_()
-        actions = mean + noise * std
+        mean_t = F.linear(latent_pi, policy.action_net.weight, policy.action_net.bias)
+        std, two_var, log_std = self._scale_terms(mean_t)
+        noise = th.empty(mean_t.shape, dtype=mean_t.dtype, device=mean_t.device).normal_()
+        self._last_mean = mean_t
+        mean = mean_t.numpy()
+        actions = mean + noise.numpy() * std  # Normal.rsample
         log_prob = -((actions - mean) ** 2) / two_var - log_std - _LOG_SQRT_2PI
-        self._last_mean = mean
-        return actions.reshape(self._action_shape), values, log_prob.sum(dim=1)
+        if log_prob.shape[1] == 1:
+            summed = th.from_numpy(log_prob[:, 0].copy())
+        elif log_prob.shape[1] == 2:
+            summed = th.from_numpy(log_prob[:, 0] + log_prob[:, 1])
+        else:
+            summed = th.from_numpy(log_prob).sum(dim=1)
+        return actions.reshape(self._action_shape), values, summed
 
     def settle(self) -> None:
         """Leave ``policy.action_dist`` as SB3's forward would after the last call: holding
@@ -223,7 +245,6 @@ class LeanPPO(PPO):
             with th.no_grad():
                 obs_tensor = obs_as_tensor(self._last_obs, self.device)  # type: ignore[arg-type]
                 actions, values, log_probs = step(obs_tensor)  # type: ignore[arg-type]
-            actions = actions.cpu().numpy()
             # np.clip (the Gaussian is unbounded) as its two ufuncs: the same values, NaN
             # included, without np.clip's Python-level dispatch
             clipped_actions = np.minimum(np.maximum(actions, low), high)
