@@ -209,18 +209,19 @@ def _sb3_class() -> type:
             term = np.asarray(term, dtype=bool)
             trunc = np.asarray(trunc, dtype=bool)
             dones = term | trunc
-            if self.per_step_info:
-                infos = split_infos(info, self.num_envs)
-            elif dones.any():  # the envs that ended get the step's keys (as per_step_info)
+            any_done = np.count_nonzero(dones) > 0
+            time_limit = (trunc & ~term).tolist()
+            if self.per_step_info or any_done:  # (else: only the envs that ended get them)
                 every = split_infos(info, self.num_envs)
-                infos = [every[i] if d else {} for i, d in enumerate(dones.tolist())]
+                infos = every if self.per_step_info else [
+                    every[i] if d else {} for i, d in enumerate(dones.tolist())]
+                for i, tl in enumerate(time_limit):
+                    infos[i]["TimeLimit.truncated"] = tl
             else:
-                infos = [{} for _ in range(self.num_envs)]
-            for i, tl in enumerate((trunc & ~term).tolist()):
-                infos[i]["TimeLimit.truncated"] = tl
+                infos = [{"TimeLimit.truncated": tl} for tl in time_limit]
             self._ep_ret += rew64
             self._ep_len += 1
-            if dones.any():
+            if any_done:
                 final = info["final_obs"]
                 for i in np.flatnonzero(dones).tolist():
                     infos[i]["terminal_observation"] = final[i].copy()
@@ -415,7 +416,7 @@ def _lean_vec_normalize_class() -> type:
                     update(self.ret_rms, self.returns)
                 rewards = self.normalize_reward(rewards)
                 self.returns[dones] = 0
-            if dones.any():
+            if np.count_nonzero(dones):
                 for idx in np.flatnonzero(dones).tolist():
                     if "terminal_observation" in infos[idx]:
                         infos[idx]["terminal_observation"] = self._normalize_array(

@@ -122,7 +122,7 @@ class InfoBuilder:
             "u": out[:, OUT_U:].copy(),
             "nonfinite": nonfinite.copy(),
         }
-        if nonfinite.any():
+        if np.count_nonzero(nonfinite):
             for key, value in NONFINITE_INFO.items():
                 info[key][nonfinite] = value
         return info

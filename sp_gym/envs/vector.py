@@ -62,6 +62,9 @@ from sp_gym.integrate import (
 )
 from sp_gym.systems.base import check_eps, check_finite_positive
 
+#: The ``_key`` masks of :data:`~sp_gym.envs.info.INFO_KEYS` (every env reports each).
+_INFO_MASK_KEYS = tuple("_" + k for k in INFO_KEYS)
+
 
 class SlowFastVectorEnv(VectorEnv):
     """``num_envs`` copies of one sp_gym env, stepped together; ``eps`` per env.
@@ -166,6 +169,8 @@ class SlowFastVectorEnv(VectorEnv):
         self._R: np.ndarray | None = None
         self._steps = np.zeros(self.num_envs, dtype=np.int64)
         self._prev_done = np.zeros(self.num_envs, dtype=bool)
+        #: the stepper's ``active`` mask under SAME_STEP (every env; private and never written)
+        self._every = np.ones(self.num_envs, dtype=bool)
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         # the single env's adaptive tolerances (its rtol/atol arguments) for every env
         self._rtol, self._atol = proto.tolerances
@@ -384,8 +389,13 @@ class SlowFastVectorEnv(VectorEnv):
             bad = np.flatnonzero(~np.all(np.isfinite(A), axis=1))
             raise InvalidActionError(
                 f"actions must be finite; envs {bad.tolist()} got {A[bad].tolist()}")
-        resetting = self._prev_done.copy()
-        active = ~resetting
+        resetting: np.ndarray | None
+        if self._same_step:  # (nothing waits for a reset: the envs that ended were reset)
+            resetting = None
+            active = self._every
+        else:
+            resetting = self._prev_done.copy()
+            active = ~resetting
         self._Y_prev[:] = self.Y
         if self._pool_bound:
             assert self._pool is not None
@@ -400,12 +410,12 @@ class SlowFastVectorEnv(VectorEnv):
         elif self._lanes is not None:
             kernel, lane_ok, fallback = self._lanes
             kernel(self.Y, A, self.CTX, active, self._out, lane_ok, fallback)
-            if fallback.any():
+            if np.count_nonzero(fallback):
                 self._step_batch(self.Y, A, self.CTX, fallback, self._out)
         else:
             self._step_batch(self.Y, A, self.CTX, active, self._out)
         nonfinite = active & ~(self._out[:, OUT_FINITE] > 0.5)  # (a NaN flag counts too)
-        if nonfinite.any():
+        if np.count_nonzero(nonfinite):
             self.Y[nonfinite] = self._Y_prev[nonfinite]
         if self._pool_bound and self._R is not None:
             rewards = self._R.copy()  # computed by the workers (before the restore above)
@@ -419,9 +429,9 @@ class SlowFastVectorEnv(VectorEnv):
             truncated = active & (self._steps >= self.max_episode_steps)
         # as the single env: a non-finite step keeps the last finite state, reward 0
         info = self._proto.info_builder.step_batch(self.eps, self._out, nonfinite)
-        if nonfinite.any():
+        if np.count_nonzero(nonfinite):
             rewards[nonfinite] = 0.0
-        if resetting.any():
+        if resetting is not None and np.count_nonzero(resetting):
             for i in np.flatnonzero(resetting):
                 self._reset_one(int(i))
             self._steps[resetting] = 0
@@ -432,14 +442,14 @@ class SlowFastVectorEnv(VectorEnv):
             info["cost"][resetting] = 0.0
             info["V"][resetting] = np.nan
         every = full_mask(self.num_envs)
-        for k in INFO_KEYS:
-            info["_" + k] = every
+        for k in _INFO_MASK_KEYS:
+            info[k] = every
         done = terminated | truncated
         if not self._same_step:
             self._prev_done = done
             return self.Y.astype(np.float32), rewards, terminated, truncated, info
         obs = self.Y.astype(np.float32)
-        if done.any():  # SAME_STEP: reset the envs that ended now
+        if np.count_nonzero(done):  # SAME_STEP: reset the envs that ended now
             info["final_obs"] = obs.copy()
             for i in np.flatnonzero(done):
                 self._reset_one(int(i))

@@ -139,7 +139,7 @@ class VectorSafetyMonitor(VectorWrapper):
         obs, rew, term, trunc, info = self.env.step(actions)
         resetting = self._resetting  # these envs were reset in this call (NEXT_STEP)
         margin = info["min_margin"]
-        if resetting.any():
+        if np.count_nonzero(resetting):
             self._reset_stats(resetting)  # info holds the reset states' margins for these
             self._start_margin(resetting, margin, info["min_margin_constraint"])
             live = ~resetting
@@ -157,13 +157,13 @@ class VectorSafetyMonitor(VectorWrapper):
                 self._interv += info["filter/intervened"]
             better = margin < self._min_margin
             h, v = info["h"], info["V"]
-        if better.any():
+        if np.count_nonzero(better):
             self._min_margin[better] = margin[better]
             self._min_idx[better] = info["min_margin_constraint"][better]
         self._min_h = np.fmin(self._min_h, h)  # fmin skips NaN (non-finite steps), as the
         self._min_v = np.fmin(self._min_v, v)  # single monitor's comparisons do
         done = term | trunc
-        if done.any():
+        if np.count_nonzero(done):
             stats = {
                 "safety/violation": self._viol > 0,
                 "safety/violating_steps": self._viol.copy(),
