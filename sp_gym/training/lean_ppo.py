@@ -10,8 +10,10 @@ rollouts step the compiled batch, so at 4 envs this call was as expensive as the
 :class:`LeanPPO` is SB3's ``PPO`` with :meth:`LeanPPO.collect_rollouts` computing that call with
 the same tensor operations, in the same order, on the same parameters and with the same draws
 from torch's generator, without the module and distribution machinery (:func:`rollout_step`):
-the actions, values and log-probabilities are the same bits, so a run is the same run
-(``tests/test_lean_ppo.py`` trains both and compares every parameter). Anything it does not
+the networks in torch, the Gaussian's sampling arithmetic and log-probability after them in
+numpy on the same float32 values (:class:`RolloutStep`). The actions, values and
+log-probabilities are the same bits, so a run is the same run (``tests/test_lean_ppo.py``
+trains both and compares every parameter). Anything it does not
 cover (another policy class or distribution, gSDE, custom feature extractors or layers) takes
 SB3's own ``collect_rollouts``. The model is a ``PPO`` in every other respect: ``save`` writes
 the same zip, which ``PPO.load`` reads (the zip does not record the algorithm's class).
