@@ -169,6 +169,56 @@ def test_rollout_step_equals_the_policy_call_for_any_action_dim(n_actions: int) 
         assert th.equal(want[1], got[1]) and th.equal(want[2], got[2])
 
 
+def _policy(n_actions: int = 2, log_std_init: float = 0.0) -> Any:
+    from gymnasium import spaces
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    th.manual_seed(0)
+    policy = ActorCriticPolicy(spaces.Box(-np.inf, np.inf, (5,), np.float32),
+                               spaces.Box(-1.0, 1.0, (n_actions,), np.float32),
+                               lambda _: 3e-4, net_arch=[8], log_std_init=log_std_init)
+    policy.set_training_mode(False)
+    return policy
+
+
+@pytest.mark.parametrize("case", ["log_std_-50", "log_std_50", "inf_mean", "huge_mean"])
+def test_rollout_step_equals_the_policy_call_off_the_numpy_path(case: str) -> None:
+    # where numpy's float32 arithmetic could warn (torch is silent), the call takes torch's:
+    # the same bits as SB3's call, NaN included, and no numpy warning
+    policy = _policy(log_std_init={"log_std_-50": -50.0, "log_std_50": 50.0}.get(case, 0.0))
+    with th.no_grad():
+        if case == "inf_mean":
+            policy.action_net.bias[0] = float("inf")
+        if case == "huge_mean":
+            policy.action_net.bias[1] = 3e38
+    step = rollout_step(policy)
+    assert step is not None
+    obs = th.as_tensor(np.random.default_rng(1).normal(size=(6, 5)).astype(np.float32))
+    with th.no_grad(), np.errstate(all="raise"):
+        th.manual_seed(2)
+        want = policy(obs)
+        th.manual_seed(2)
+        got = step(obs)
+    np.testing.assert_array_equal(want[0].numpy(), got[0])
+    for w, g in zip(want[1:], got[1:]):
+        np.testing.assert_array_equal(w.numpy(), g.numpy())
+
+
+def test_rollout_step_refuses_what_sb3_refuses() -> None:
+    policy = _policy()
+    step = rollout_step(policy)
+    assert step is not None
+    obs = th.zeros((3, 5))
+    with pytest.raises(RuntimeError, match="no_grad"):
+        step(obs)
+    with th.no_grad():
+        policy.action_net.bias[0] = float("nan")
+        with pytest.raises(ValueError):  # SB3's own call: Normal's argument check
+            policy(obs)
+        with pytest.raises(ValueError):
+            step(obs)
+
+
 def test_zip_is_a_ppo_zip(tmp_path: Path) -> None:
     model = LeanPPO("MlpPolicy", _arm_venv(), seed=0, n_steps=32, batch_size=32, n_epochs=1,
                     device="cpu")

@@ -159,29 +159,45 @@ class RolloutStep:
         self._action_shape = (-1, *policy.action_space.shape)  # type: ignore[misc]
         self._last_mean: th.Tensor | None = None
         # the Gaussian's scale terms, which depend only on log_std (fixed during a rollout)
-        # and the batch shape: the same values SB3 recomputes at every call
-        self._scale: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        # and the batch shape: the same values SB3 recomputes at every call, and whether
+        # numpy may take the arithmetic (see _scale_terms)
+        self._scale: tuple[th.Tensor, np.ndarray, np.ndarray, np.ndarray, float] | None = None
 
-    def _scale_terms(self, mean: th.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(std, 2 * std**2, std.log())`` for a batch shaped like ``mean`` (computed by
-        torch, as ``Normal`` does, and kept as float32 arrays)."""
+    def _scale_terms(self, mean: th.Tensor
+                     ) -> tuple[th.Tensor, np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(std, std, 2 * std**2, std.log(), bound)`` for a batch shaped like ``mean``
+        (computed by torch, as ``Normal`` does; the first as a tensor, the next three as
+        float32 arrays). ``bound``: the largest ``|mean|`` for which the numpy arithmetic
+        cannot overflow, nor divide by zero, where torch's would be silent: with every std in
+        ``[1e-10, 1e10]`` (``log_std`` within +-23) and ``|mean| <= 1e18 min(std)`` the
+        squared deviation over ``2 std**2`` stays below about 1e38 (a float32 normal draw is
+        below 9 in magnitude); else -1 (every call takes torch's arithmetic)."""
         if self._scale is None or self._scale[0].shape != mean.shape:
             std = th.ones_like(mean) * self.policy.log_std.exp()
-            self._scale = (std.numpy(), (2 * std ** 2).numpy(), std.log().numpy())
+            lo, hi = float(std.min()), float(std.max())
+            bound = min(1e18 * lo, 1e25) if 1e-10 <= lo and hi <= 1e10 else -1.0
+            self._scale = (std, std.numpy(), (2 * std ** 2).numpy(), std.log().numpy(), bound)
         return self._scale
 
     def __call__(self, obs: th.Tensor) -> tuple[np.ndarray, th.Tensor, th.Tensor]:
         """``(actions, values, log_prob)`` of ``policy(obs)``: the actions as a numpy array
         (what SB3's loop makes of them at once), the others as tensors."""
+        if th.is_grad_enabled():
+            raise RuntimeError("RolloutStep: call it under torch.no_grad() (it computes the "
+                               "policy's rollout call, which SB3 makes without gradients)")
         policy = self.policy
         features = obs.float().flatten(1)  # preprocess_obs (Box) + FlattenExtractor
         latent_pi, latent_vf = _run(self._pi, features), _run(self._vf, features)
         values = F.linear(latent_vf, policy.value_net.weight, policy.value_net.bias)
         mean_t = F.linear(latent_pi, policy.action_net.weight, policy.action_net.bias)
-        std, two_var, log_std = self._scale_terms(mean_t)
+        std_t, std, two_var, log_std, bound = self._scale_terms(mean_t)
         noise = th.empty(mean_t.shape, dtype=mean_t.dtype, device=mean_t.device).normal_()
         self._last_mean = mean_t
         mean = mean_t.numpy()
+        # (NaN and inf fail the test too: a diverged policy takes torch's path, which raises
+        # SB3's ValueError on a NaN mean)
+        if not float(np.abs(mean).max()) <= bound:
+            return self._torch_tail(mean_t, std_t, noise, values)
         actions = mean + noise.numpy() * std  # Normal.rsample
         log_prob = -((actions - mean) ** 2) / two_var - log_std - _LOG_SQRT_2PI
         if log_prob.shape[1] == 1:
@@ -191,6 +207,16 @@ class RolloutStep:
         else:
             summed = th.from_numpy(log_prob).sum(dim=1)
         return actions.reshape(self._action_shape), values, summed
+
+    def _torch_tail(self, mean: th.Tensor, std: th.Tensor, noise: th.Tensor,
+                    values: th.Tensor) -> tuple[np.ndarray, th.Tensor, th.Tensor]:
+        """The Gaussian's part of the call as SB3 computes it, through torch's ``Normal``
+        (whose argument check raises SB3's ``ValueError`` on a NaN mean or a zero scale),
+        on the noise already drawn: for a non-finite mean or an extreme ``log_std``."""
+        dist = th.distributions.Normal(mean, std)
+        actions = dist.loc + noise * dist.scale  # Normal.rsample
+        log_prob = dist.log_prob(actions).sum(dim=1)
+        return actions.numpy().reshape(self._action_shape), values, log_prob
 
     def settle(self) -> None:
         """Leave ``policy.action_dist`` as SB3's forward would after the last call: holding
