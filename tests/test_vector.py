@@ -846,3 +846,20 @@ def test_vector_env_takes_the_single_envs_tolerances():
     np.testing.assert_array_equal(base.CTX[:, HDR_RTOL:HDR_ATOL + 1], [[1e-7, 1e-9]] * 2)
     with pytest.raises(InvalidParameterError, match="rtol"):
         base.set_tolerances(-1.0)
+
+
+def test_a_pickle_of_an_earlier_version_steps_as_the_original() -> None:
+    # an env pickled before the SAME_STEP mask `_every` existed gets it on unpickling
+    import pickle
+
+    env = make_vec("sp_gym/ArmMotor-v0", 3, eps=0.01, autoreset_mode=AutoresetMode.SAME_STEP)
+    env.reset(seed=4)
+    old = pickle.loads(pickle.dumps(env.unwrapped))
+    del old.__dict__["_every"]
+    back = pickle.loads(pickle.dumps(old))
+    actions = random_actions(env.single_action_space, 5, 3, seed=1)
+    for a in actions:
+        want = env.step(a)
+        got = back.step(a)
+        np.testing.assert_array_equal(want[0], got[0])
+        np.testing.assert_array_equal(want[1], got[1])

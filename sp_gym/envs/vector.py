@@ -481,6 +481,12 @@ class SlowFastVectorEnv(VectorEnv):
                 "close() this one first to copy it as a one-process env")
         return super().__reduce_ex__(protocol)
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # (an env pickled by an earlier version lacks the masks added since)
+        self.__dict__.update(state)
+        if "_every" not in state:
+            self._every = np.ones(self.num_envs, dtype=bool)
+
     def success(self) -> np.ndarray:
         """Per-env task success at the current states (as the single env's ``is_success``)."""
         return self._proto.success_batch(self.Y)
