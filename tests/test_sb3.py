@@ -647,3 +647,26 @@ def test_lean_vec_normalize_saves_a_plain_vec_normalize(tmp_path):
     assert type(pickle.loads(pickle.dumps(lean))) is VecNormalize
     with pytest.raises(TypeError, match="needs an SB3 VecNormalize, got list"):
         lean_vec_normalize([])
+
+
+@pytest.mark.parametrize("env_id, filter_method", [
+    ("sp_gym/ArmMotor-v0", "none"), ("sp_gym/ArmMotor-v0", "qp"), ("sp_gym/Toy-v0", "none"),
+    ("sp_gym/Toy-v0", "qp"), ("sp_gym/PlantOptimizer-v0", "none")])
+def test_sb3_env_checker_passes_on_the_training_stack(env_id: str, filter_method: str) -> None:
+    # SB3's check_env on each env of the training stack (--vec dummy builds exactly these;
+    # the native SB3VecEnv steps the same transitions, test_native_matches_dummy_bit_for_bit),
+    # with every checker warning an error: spaces, reset/step signatures, dtypes, the [-1, 1]
+    # action space SB3 recommends
+    import warnings
+
+    from stable_baselines3.common.env_checker import check_env
+
+    from sp_gym.evaluation import make_env
+    from sp_gym.wrappers import SafetyPenalty
+
+    env = make_env(env_id, eps=0.01, filter=filter_method)
+    if filter_method != "none":
+        env = SafetyPenalty(env, intervention=1.0, violation=100.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        check_env(env, warn=True, skip_render_check=True)
