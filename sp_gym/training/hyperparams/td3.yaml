@@ -1,4 +1,8 @@
 # TD3 defaults per env. Actions are rescaled to [-1, 1].
+# n_envs 1: an off-policy step is its gradient steps (train_freq = gradient_steps, one
+# update per env step): TD3 ran at 248-267 steps/s on the arm through qp with --vec native
+# and --vec dummy alike (2026-12-24, 2-vCPU EPYC), the env's step about 1% of it. More envs
+# at the same train_freq would mean fewer updates per sample: another recipe, not a speed-up.
 default: &default
   n_envs: 1
   normalize: false
